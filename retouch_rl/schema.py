@@ -1,0 +1,139 @@
+"""The data contract: every TensorDict key retouch-rl reads or writes, with its shape.
+
+One place defines the keys, so the env, the collector, the dataset, the recipes and the modules
+agree without importing each other. Shapes are per sample; leading batch dims come first, e.g.
+``tactile_window`` is ``(*B, 10, 5, 120, 3)``. See ``docs/data.md`` for the prose version.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import torch
+
+SCHEMA_VERSION = 1
+
+# Sizes [SPEC 1].
+NUM_FINGERS = 5
+TAXELS_PER_FINGER = 120
+FORCE_AXES = 3
+HISTORY = 10  # 9 history frames + the current one
+HORIZON = 16  # action chunk length H
+SEGMENT = 4  # steps per future-tactile segment; HORIZON // SEGMENT segments
+ARM_DOF = 6
+HAND_DOF = 12
+STATE_DIM = ARM_DOF + HAND_DOF
+REFINE_OFFSETS = (4, 8, 12)
+VIEWS = ("wrist", "front", "side")
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+TACTILE_FRAME = (NUM_FINGERS, TAXELS_PER_FINGER, FORCE_AXES)
+
+
+class Keys:
+    """TensorDict keys. Observation keys sit at the root, as TorchRL envs emit them."""
+
+    # Observations (env -> collector -> buffer).
+    TACTILE = "tactile"  # (5, 120, 3) float32, N, current frame in each pad's frame
+    TACTILE_WINDOW = "tactile_window"  # (10, 5, 120, 3) float32, oldest first, current last
+    PROPRIO = "proprio"  # (18,) float32, rad: 6 arm joints then 12 hand joints
+    IMAGES = "images"  # sub-TensorDict: one (H, W, 3) uint8 image per view in VIEWS
+    INSTRUCTION = "instruction"  # str (NonTensorData), one per task
+    TASK_ID = "task_id"  # () int64, index into the task list of the dataset/env
+    # Per-step action and episode bookkeeping.
+    ACTION = "action"  # (18,) float32, absolute joint-position command, rad
+    EXPERT_ACTION = "expert_action"  # (18,) float32, the scripted expert's command at this state
+    SCORE = "score"  # () float32 in [0, 1], rubric credit earned so far
+    SUCCESS = "success"  # () bool
+    EPISODE = "episode"  # () int64, episode index within a dataset
+    STEP = "step"  # () int64, step index within its episode
+    # Training windows (dataset -> recipe).
+    ACTION_CHUNK = "action_chunk"  # (16, 18) float32, A[t:t+16]
+    ACTION_MASK = "action_mask"  # (16,) bool, False where the chunk ran past the episode end
+    FUTURE_TACTILE = "future_tactile"  # (16, 5, 120, 3) float32, tau[t:t+16]
+    OFFSET_TACTILE_WINDOWS = "offset_tactile_windows"  # (3, 10, 5, 120, 3), T_{t+o}, o in 4/8/12
+    # Policy state carried in the rollout TensorDict (collector <-> policy).
+    POLICY = "policy"
+    PHASE = ("policy", "phase")  # () int64, steps executed in the current chunk, 0..15
+    CHUNK = ("policy", "chunk")  # (16, 18) float32, current chunk, aligned with its start
+    NOISE = ("policy", "noise")  # (16, 18) float32, the chunk's flow-matching noise sample
+    LATENTS = ("policy", "latents")  # (20, D) float32, the latest refined tactile latents
+    CHUNK_STATE = ("policy", "chunk_state")  # (18,) float32, s_k, proprio at the chunk start
+    CONTEXT = ("policy", "context")  # sub-TensorDict, the backbone's per-layer K/V cache
+
+
+@dataclass(frozen=True)
+class Field:
+    """A key's per-sample shape, dtype and value range."""
+
+    key: str | tuple[str, ...]
+    shape: tuple[int, ...]
+    dtype: torch.dtype
+    low: float | None = None
+    high: float | None = None
+    finite: bool = True
+
+
+FIELDS: dict[str, Field] = {
+    "tactile": Field(Keys.TACTILE, TACTILE_FRAME, torch.float32),
+    "tactile_window": Field(Keys.TACTILE_WINDOW, (HISTORY, *TACTILE_FRAME), torch.float32),
+    "proprio": Field(Keys.PROPRIO, (STATE_DIM,), torch.float32),
+    "action": Field(Keys.ACTION, (STATE_DIM,), torch.float32),
+    "action_chunk": Field(Keys.ACTION_CHUNK, (HORIZON, STATE_DIM), torch.float32),
+    "action_mask": Field(Keys.ACTION_MASK, (HORIZON,), torch.bool, finite=False),
+    "future_tactile": Field(Keys.FUTURE_TACTILE, (HORIZON, *TACTILE_FRAME), torch.float32),
+    "offset_tactile_windows": Field(
+        Keys.OFFSET_TACTILE_WINDOWS, (len(REFINE_OFFSETS), HISTORY, *TACTILE_FRAME), torch.float32
+    ),
+    "score": Field(Keys.SCORE, (), torch.float32, low=0.0, high=1.0),
+    "phase": Field(Keys.PHASE, (), torch.int64, low=0, high=HORIZON - 1, finite=False),
+}
+
+
+def _fmt(shape: Sequence[int]) -> str:
+    return "(" + ", ".join(str(s) for s in shape) + ")"
+
+
+def check_tensor(
+    name: str,
+    x: torch.Tensor,
+    shape: Sequence[int | None],
+    *,
+    batch_dims: int | None = None,
+    dtype: torch.dtype | None = None,
+    finite: bool = True,
+    low: float | None = None,
+    high: float | None = None,
+) -> torch.Tensor:
+    """Validate ``x`` against a trailing ``shape`` (``None`` = any size) and return it unchanged.
+
+    ``batch_dims`` fixes how many leading dims may precede ``shape`` (``None`` = any number).
+    Raises ``ValueError`` naming ``name``, the expected and the actual shape, dtype or range.
+    Nothing is broadcast: a missing or extra dim is an error.
+    """
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name}: expected a torch.Tensor, got {type(x).__name__}")
+    shape = tuple(shape)
+    want = ("*B, " if batch_dims is None else "B, " * batch_dims) + _fmt(shape)[1:]
+    lead = x.ndim - len(shape)
+    ok = lead >= 0 and (batch_dims is None or lead == batch_dims)
+    ok = ok and all(s is None or s == d for s, d in zip(shape, x.shape[lead:]))
+    if not ok:
+        raise ValueError(f"{name}: expected shape ({want}, got {_fmt(x.shape)}")
+    if dtype is not None and x.dtype != dtype:
+        raise ValueError(f"{name}: expected dtype {dtype}, got {x.dtype}")
+    if finite and x.is_floating_point() and not torch.isfinite(x).all():
+        bad = (~torch.isfinite(x)).sum().item()
+        raise ValueError(f"{name}: {bad} non-finite values (NaN or inf) in shape {_fmt(x.shape)}")
+    if low is not None and x.numel() and x.min() < low:
+        raise ValueError(f"{name}: values must be >= {low}, got min {x.min().item():.6g}")
+    if high is not None and x.numel() and x.max() > high:
+        raise ValueError(f"{name}: values must be <= {high}, got max {x.max().item():.6g}")
+    return x
+
+
+def check_field(field: str, x: torch.Tensor, *, batch_dims: int | None = None) -> torch.Tensor:
+    """Validate ``x`` against the schema entry ``FIELDS[field]``."""
+    f = FIELDS[field]
+    return check_tensor(
+        field, x, f.shape, batch_dims=batch_dims, dtype=f.dtype, finite=f.finite, low=f.low, high=f.high
+    )
