@@ -51,6 +51,10 @@ class Keys:
     ACTION_MASK = "action_mask"  # (16,) bool, False where the chunk ran past the episode end
     FUTURE_TACTILE = "future_tactile"  # (16, 5, 120, 3) float32, tau[t:t+16]
     OFFSET_TACTILE_WINDOWS = "offset_tactile_windows"  # (3, 10, 5, 120, 3), T_{t+o}, o in 4/8/12
+    # Tactile-Patch Encoder outputs (default out keys of its TensorDict wrapper).
+    TACTILE_TOKENS = "tactile_tokens"  # (10, D): 5 pooled-history finger tokens, then 5 current
+    FUTURE_TACTILE_TOKENS = "future_tactile_tokens"  # (20, D): 4 segments x 5 fingers, segment-major
+    TACTILE_FRAME_TOKENS = "tactile_frame_tokens"  # (5, D): one token per finger of one frame
     # Policy state carried in the rollout TensorDict (collector <-> policy).
     POLICY = "policy"
     PHASE = ("policy", "phase")  # () int64, steps executed in the current chunk, 0..15
