@@ -1,0 +1,92 @@
+"""Metrics to TorchRL's loggers (wandb offline by default, CSV), a history for plots, progress bars.
+
+Backends come from the ``logger`` config group: ``backends: [wandb, csv]`` etc. wandb runs in
+offline mode unless ``wandb.offline=false``: nothing needs the network; ``wandb sync <run>/wandb``
+uploads later. Only rank 0 logs. The in-memory :class:`MetricHistory` is stored in checkpoints, so
+plots after a resumed run cover the whole run.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from tqdm.auto import tqdm
+
+BACKENDS = ("wandb", "csv")
+
+
+class MetricHistory:
+    """``name -> [(step, value), ...]``; a resumed run drops points logged after its checkpoint."""
+
+    def __init__(self) -> None:
+        self.points: dict[str, list[tuple[int, float]]] = {}
+
+    def add(self, metrics: Mapping[str, float], step: int) -> None:
+        for k, v in metrics.items():
+            self.points.setdefault(k, []).append((int(step), float(v)))
+
+    def series(self, name: str) -> tuple[list[int], list[float]]:
+        pts = self.points.get(name, [])
+        return [s for s, _ in pts], [v for _, v in pts]
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {k: torch.tensor(v, dtype=torch.float64).reshape(-1, 2) for k, v in self.points.items()}
+
+    def load_state_dict(self, state: Mapping[str, torch.Tensor], upto_step: int | None = None) -> None:
+        self.points = {}
+        for k, t in state.items():
+            pts = [(int(s), float(v)) for s, v in t.tolist()]
+            self.points[k] = [p for p in pts if upto_step is None or p[0] <= upto_step]
+
+
+def make_torchrl_loggers(cfg: Mapping[str, Any], run_dir: Path, exp_name: str, config: dict | None = None) -> list:
+    """Build the configured ``torchrl.record.loggers`` instances, writing under ``run_dir``."""
+    from torchrl.record.loggers import CSVLogger, WandbLogger
+
+    run_dir, out = Path(run_dir), []
+    for name in cfg.get("backends", []):
+        if name not in BACKENDS:
+            raise ValueError(f"logger.backends: unknown backend {name!r}; expected some of {list(BACKENDS)}")
+        if name == "csv":
+            out.append(CSVLogger(exp_name=exp_name, log_dir=str(run_dir / "csv")))
+        if name == "wandb":
+            w = cfg.get("wandb", {})
+            os.environ.setdefault("WANDB_SILENT", "true")
+            out.append(WandbLogger(exp_name=exp_name, offline=bool(w.get("offline", True)), save_dir=str(run_dir),
+                                   project=w.get("project", "retouch-rl"), config=config,
+                                   log_env_packages=False))
+    return out
+
+
+class RunLogger:
+    """Fan metrics out to the backends and keep the history. Inactive on ranks other than 0."""
+
+    def __init__(self, cfg: Mapping[str, Any], run_dir: Path, exp_name: str, enabled: bool = True,
+                 config: dict | None = None):
+        self.enabled = enabled
+        self.history = MetricHistory()
+        self.backends = make_torchrl_loggers(cfg, run_dir, exp_name, config) if enabled else []
+
+    def log(self, metrics: Mapping[str, float], step: int) -> None:
+        if not self.enabled:
+            return
+        self.history.add(metrics, step)
+        for backend in self.backends:
+            for k, v in metrics.items():
+                backend.log_scalar(k, float(v), step=step)
+
+    def close(self) -> None:
+        for backend in self.backends:
+            exp = getattr(backend, "experiment", None)
+            if hasattr(exp, "finish"):
+                exp.finish()
+            for f in getattr(exp, "files", {}).values():
+                f.close()
+
+
+def progress(total: int, initial: int = 0, desc: str = "", enabled: bool = True) -> tqdm:
+    """A tqdm bar with ETA (``remaining``) and rate; silent on other ranks or when disabled."""
+    return tqdm(total=total, initial=initial, desc=desc, disable=not enabled, dynamic_ncols=True,
+                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}, {rate_fmt}{postfix}]")

@@ -1,0 +1,83 @@
+"""End-of-run PNGs: loss curves, and the encoder's patch reconstruction like the paper's Fig. 5.
+
+Fig. 5 shows, per finger, the ground-truth patch-wise magnitudes of the contact-gated mean forces
+next to the ones the force head reconstructs from the finger token. :func:`plot_patch_reconstruction`
+draws one panel per finger with grouped bars over the five patches.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only; never a display
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+from retouch_rl.training.logging import MetricHistory  # noqa: E402
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_loss_curves(history: MetricHistory, path: str | Path, prefix: str = "loss") -> Path:
+    """One panel per metric whose name starts with ``prefix`` (train and eval), log-scale y."""
+    names = sorted(k for k in history.points if k.split("/")[-1].startswith(prefix) or k.startswith(prefix))
+    if not names:
+        raise ValueError(f"plot_loss_curves: no metric starting with {prefix!r} in {sorted(history.points)}")
+    cols = min(3, len(names))
+    rows = (len(names) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
+    for ax, name in zip(axes.flat, names):
+        steps, values = history.series(name)
+        ax.plot(steps, values, lw=1.2)
+        if all(v > 0 for v in values):
+            ax.set_yscale("log")
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("step")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(names):]:
+        ax.axis("off")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_patch_reconstruction(
+    truth: torch.Tensor,
+    predicted: torch.Tensor,
+    path: str | Path,
+    fingers: Sequence[str],
+    patches: Sequence[str],
+    title: str = "patch force magnitude: ground truth vs predicted",
+) -> Path:
+    """``truth``/``predicted``: ``(F, P)`` patch force magnitudes of one tactile frame."""
+    f, p = len(fingers), len(patches)
+    for name, t in (("truth", truth), ("predicted", predicted)):
+        if tuple(t.shape) != (f, p):
+            raise ValueError(f"plot_patch_reconstruction: {name} expected shape ({f}, {p}), got {tuple(t.shape)}")
+    truth, predicted = truth.detach().float().cpu(), predicted.detach().float().cpu()
+    top = float(max(truth.max(), predicted.max(), 1e-6)) * 1.1
+    fig, axes = plt.subplots(1, f, figsize=(2.6 * f, 2.8), sharey=True)
+    x = torch.arange(p).float()
+    for i, ax in enumerate(axes):
+        ax.bar(x - 0.2, truth[i], width=0.4, label="ground truth", color="#4c72b0")
+        ax.bar(x + 0.2, predicted[i], width=0.4, label="predicted", color="#dd8452")
+        ax.set_xticks(x.tolist(), list(patches), rotation=45, fontsize=8)
+        ax.set_title(fingers[i], fontsize=10)
+        ax.set_ylim(0, top)
+    axes[0].set_ylabel("|mean force| (normalized)")
+    axes[-1].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)

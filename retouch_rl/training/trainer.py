@@ -1,0 +1,245 @@
+"""The training loop both recipes share: batches -> loss terms -> guarded AdamW step -> logs/checkpoints.
+
+The recipe builds the pieces (model, loss, optimizer, loader) and a :class:`Trainer` runs them.
+One step:
+
+1. draw a batch (the count of batches drawn is the data iterator's position);
+2. ``loss(batch)`` under bf16 autocast where the device has it (float32 on CPU);
+3. stop on a NaN/inf term before any update (all ranks agree);
+4. backward (DDP averages gradients), clip, check the gradient norm, AdamW step, schedule, EMA;
+5. log every ``log_every``, evaluate every ``eval_every``, checkpoint every ``ckpt_every`` (rank 0).
+
+Resume restores every state, fast-forwards a fresh iterator to the stored position, then restores
+all RNGs, so the continued loss curve equals an uninterrupted run's step for step.
+"""
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Mapping
+
+import torch
+from torch import nn
+
+from retouch_rl.training import distributed as D
+from retouch_rl.training.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from retouch_rl.training.ema import EMA
+from retouch_rl.training.logging import RunLogger, progress
+from retouch_rl.training.nan_guard import NonFiniteLossError, check_finite
+
+
+@dataclass
+class LoopConfig:
+    total_steps: int
+    log_every: int = 10
+    ckpt_every: int = 500
+    eval_every: int = 0  # 0: only at the end
+    grad_clip: float = 1.0
+    precision: str = "auto"  # auto | bf16 | fp32
+    find_unused_parameters: bool = False
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.total_steps < 1:
+            raise ValueError(f"total_steps: expected >= 1, got {self.total_steps}")
+        if self.ckpt_every and self.ckpt_every % self.log_every:
+            # a resume starts at a checkpoint; it must also start a fresh logging window
+            raise ValueError(f"ckpt_every ({self.ckpt_every}) must be a multiple of log_every ({self.log_every})")
+        if self.precision not in ("auto", "bf16", "fp32"):
+            raise ValueError(f"precision: expected auto, bf16 or fp32, got {self.precision!r}")
+
+
+def autocast_dtype(precision: str, device: torch.device) -> torch.dtype | None:
+    """bf16 where the device supports it (CUDA with bf16), else None (= float32)."""
+    has_bf16 = device.type == "cuda" and torch.cuda.is_bf16_supported()
+    if precision == "bf16" and not has_bf16:
+        raise ValueError(f"precision: bf16 requested but device {device} has no bf16 support; use precision=fp32")
+    return torch.bfloat16 if precision in ("auto", "bf16") and has_bf16 else None
+
+
+@contextlib.contextmanager
+def preserved_rng() -> Iterator[None]:
+    """Run evaluation without moving the training RNG streams (so cadence never changes the run)."""
+    state = capture_rng()
+    try:
+        yield
+    finally:
+        restore_rng(state)
+
+
+class _LossTerms(nn.Module):
+    """DDP wants a module whose forward computes the loss; return plain tensors, not a TensorDict."""
+
+    def __init__(self, loss: nn.Module):
+        super().__init__()
+        self.loss = loss
+
+    def forward(self, batch: Any) -> dict[str, torch.Tensor]:
+        out = self.loss(batch)
+        return {k: out[k] for k in out.keys() if isinstance(k, str) and isinstance(out[k], torch.Tensor)}
+
+
+class Trainer:
+    """Runs ``cfg.total_steps`` optimizer steps of ``loss`` over batches from ``make_batches()``.
+
+    Args:
+        model: the module whose weights are trained and checkpointed (``loss`` calls it).
+        loss: module mapping a batch to a dict/TensorDict with scalar ``loss_*`` terms (summed) and
+            optionally other scalars (logged).
+        make_batches: returns a fresh, seeded batch iterator (called again on resume).
+        identity: ``model_config`` (dict), ``layout`` (fingerprint) and ``split_id``, stored in and
+            checked against every checkpoint.
+        generators: named ``torch.Generator``s outside the global RNG (the sampler's).
+        evaluate: ``fn(step) -> {name: float}`` run on rank 0 every ``eval_every`` steps and at the end.
+        extra_state: ``fn() -> dict`` of more things to checkpoint (the resolved config).
+    """
+
+    def __init__(self, cfg: LoopConfig, *, model: nn.Module, loss: nn.Module, optimizer: torch.optim.Optimizer,
+                 scheduler: torch.optim.lr_scheduler.LRScheduler, make_batches: Callable[[], Iterator],
+                 ctx: D.DistContext, run_dir: Path, logger: RunLogger, identity: Mapping[str, Any],
+                 ema: EMA | None = None, generators: Mapping[str, torch.Generator] | None = None,
+                 evaluate: Callable[[int], Mapping[str, float]] | None = None,
+                 extra_state: Callable[[], dict] | None = None, batch_size: int = 1):
+        self.cfg, self.model, self.optimizer, self.scheduler = cfg, model, optimizer, scheduler
+        self.make_batches, self.ctx, self.logger, self.ema = make_batches, ctx, logger, ema
+        self.identity, self.generators = dict(identity), dict(generators or {})
+        self.evaluate, self.extra_state, self.batch_size = evaluate, extra_state, batch_size
+        self.run_dir = Path(run_dir)
+        self.ckpt_dir = self.run_dir / "checkpoints"
+        self.loss = D.wrap_ddp(_LossTerms(loss), ctx, cfg.find_unused_parameters)
+        self.amp = autocast_dtype(cfg.precision, ctx.device)
+        self.step = 0  # optimizer steps done
+        self.batches = 0  # batches drawn from the iterator
+        self._iter: Iterator | None = None
+
+    # ---- checkpoints ----------------------------------------------------------------------------
+    @property
+    def last_path(self) -> Path:
+        return self.ckpt_dir / "last.pt"
+
+    def state(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "ema": self.ema.state_dict() if self.ema else None,
+            "rng": capture_rng(self.generators),
+            "step": self.step,
+            "batches": self.batches,
+            "history": self.logger.history.state_dict(),
+            "extra": self.extra_state() if self.extra_state else {},
+            **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")},
+        }
+
+    def save(self, name: str = "last.pt") -> Path | None:
+        if not self.ctx.is_main:  # rank 0 writes; the others hold identical weights
+            return None
+        return save_checkpoint(self.ckpt_dir / name, self.state())
+
+    def resume(self, path: str | Path | None = None) -> None:
+        """Restore everything from ``path`` (default: this run's ``last.pt``)."""
+        ckpt = load_checkpoint(path or self.last_path, **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")})
+        self.model.load_state_dict(ckpt["model"])
+        self.optimizer.load_state_dict(ckpt["optimizer"])
+        self.scheduler.load_state_dict(ckpt["scheduler"])
+        if self.ema is not None:
+            if ckpt["ema"] is None:
+                raise ValueError(f"resume: {path or self.last_path} has no EMA state but this run has ema.enabled=true")
+            self.ema.load_state_dict(ckpt["ema"])
+        self.step, self.batches = int(ckpt["step"]), int(ckpt["batches"])
+        self.logger.history.load_state_dict(ckpt["history"], upto_step=self.step)
+        self._iter = self.make_batches()
+        for _ in range(self.batches):  # the iterator position; its own generator replays exactly
+            next(self._iter)
+        restore_rng(ckpt["rng"], self.generators)  # after the fast-forward, which may draw globally
+
+    # ---- one step -------------------------------------------------------------------------------
+    def _next_batch(self) -> Any:
+        if self._iter is None:
+            self._iter = self.make_batches()
+        batch = next(self._iter)
+        self.batches += 1
+        return batch.to(self.ctx.device) if hasattr(batch, "to") else batch
+
+    def _stop_if_nonfinite(self, terms: Mapping[str, torch.Tensor]) -> None:
+        try:
+            check_finite(terms, self.step, str(self.last_path) if self.last_path.exists() else None)
+            local = None
+        except NonFiniteLossError as e:
+            local = e
+        if D.any_across_ranks(local is not None, self.ctx):
+            raise local or NonFiniteLossError(self.step, "a loss term on another rank", float("nan"))
+
+    def train_step(self) -> dict[str, float]:
+        self.model.train()
+        t0 = time.perf_counter()
+        batch = self._next_batch()
+        t_data = time.perf_counter() - t0
+        with torch.autocast(self.ctx.device.type, dtype=self.amp or torch.float32, enabled=self.amp is not None):
+            out = self.loss(batch)
+        terms = {k: v.float() for k, v in out.items() if k.startswith("loss_")}
+        if not terms:
+            raise ValueError(f"loss: returned no 'loss_*' terms, got keys {sorted(out)}")
+        self._stop_if_nonfinite(terms)
+        total = sum(terms.values())
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        params = [p for g in self.optimizer.param_groups for p in g["params"]]
+        gnorm = torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
+        self._stop_if_nonfinite({"grad_norm": gnorm})
+        self.optimizer.step()
+        self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update(self.model)
+        self.step += 1
+        dt = time.perf_counter() - t0
+        metrics = {k: v.item() for k, v in terms.items()}
+        metrics.update({k: v.item() for k, v in out.items() if not k.startswith("loss_") and v.numel() == 1})
+        metrics.update({"loss": total.item(), "grad_norm": gnorm.item(), "time/step_s": dt, "time/data_s": t_data})
+        for g in self.optimizer.param_groups:
+            metrics[f"lr/{g.get('name', 'main')}"] = g["lr"]
+        return metrics
+
+    # ---- the loop -------------------------------------------------------------------------------
+    def _log(self, window: list[dict[str, float]], step: int) -> dict[str, float]:
+        keys = window[-1].keys()
+        mean = {k: sum(m[k] for m in window) / len(window) for k in keys}
+        mean = D.mean_across_ranks(mean, self.ctx)
+        step_s, data_s = mean.pop("time/step_s"), mean.pop("time/data_s")
+        mean["time/steps_per_s"] = 1.0 / max(step_s, 1e-9)
+        mean["time/samples_per_s"] = self.batch_size * self.ctx.world_size / max(step_s, 1e-9)
+        mean["time/data_share"] = data_s / max(step_s, 1e-9)
+        self.logger.log(mean, step)
+        return mean
+
+    def _run_eval(self) -> None:
+        if self.evaluate is not None and self.ctx.is_main:
+            with preserved_rng(), torch.no_grad():
+                self.model.eval()
+                metrics = dict(self.evaluate(self.step))
+            self.logger.log(metrics, self.step)
+        D.barrier(self.ctx)
+
+    def run(self) -> dict[str, float]:
+        cfg, window, last = self.cfg, [], {}
+        bar = progress(cfg.total_steps, self.step, desc="train", enabled=cfg.progress and self.ctx.is_main)
+        try:
+            while self.step < cfg.total_steps:
+                window.append(self.train_step())
+                bar.update(1)
+                if self.step % cfg.log_every == 0 or self.step == cfg.total_steps:
+                    last = self._log(window, self.step)
+                    window = []
+                    bar.set_postfix(loss=f"{last['loss']:.4g}", refresh=False)
+                if cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < cfg.total_steps:
+                    self._run_eval()
+                if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
+                    self.save()
+        finally:
+            bar.close()
+        self._run_eval()
+        self.save()
+        self.save("final.pt")
+        return last

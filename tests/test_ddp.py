@@ -1,0 +1,93 @@
+"""DDP on 2 CPU ranks over loopback (gloo): disjoint shards, identical weights, rank-0 checkpoints."""
+from __future__ import annotations
+
+import os
+import socket
+
+import torch
+import torch.multiprocessing as mp
+from torch import nn
+
+from retouch_rl.training.distributed import init_distributed, shutdown
+from retouch_rl.training.logging import RunLogger
+from retouch_rl.training.optim import build_optimizer
+from retouch_rl.training.trainer import LoopConfig, Trainer
+
+OPTIM = {"lr": 1e-2, "lr_final": 1e-3, "warmup_steps": 1, "weight_decay": 0.01, "betas": [0.9, 0.999], "eps": 1e-8}
+STEPS, PER_RANK = 3, 8
+
+
+class MSELoss(nn.Module):
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, batch):
+        return {"loss_mse": (self.model(batch["x"]) - batch["y"]).pow(2).mean()}
+
+
+def sharded_batches(rank: int, world: int, seed: int = 0, global_batch: int = 2 * PER_RANK):
+    """Each step draws one global batch from a seeded stream; rank r keeps rows r::world."""
+    gen = torch.Generator().manual_seed(seed)
+    while True:
+        x = torch.randn(global_batch, 5, generator=gen)
+        y = x.sum(-1, keepdim=True).sin()
+        yield {"x": x[rank::world], "y": y[rank::world], "rows": torch.arange(global_batch)[rank::world]}
+
+
+def run(rank: int, world: int, port: int, out: str) -> None:
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
+                      MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    ctx = init_distributed("cpu")
+    torch.manual_seed(rank)  # different init per rank: DDP must broadcast rank 0's weights
+    model = nn.Sequential(nn.Linear(5, 16), nn.Tanh(), nn.Linear(16, 1))
+    opt, sched = build_optimizer({"all": list(model.parameters())}, OPTIM, total_steps=STEPS)
+    seen = []
+
+    def batches():
+        for b in sharded_batches(ctx.rank, ctx.world_size):
+            seen.append(b.pop("rows"))
+            yield b
+
+    trainer = Trainer(LoopConfig(total_steps=STEPS, log_every=1, ckpt_every=1, progress=False), model=model,
+                      loss=MSELoss(model), optimizer=opt, scheduler=sched, make_batches=batches, ctx=ctx,
+                      run_dir=os.path.join(out, "run"), logger=RunLogger({"backends": ["csv"]}, os.path.join(out, "run"), "ddp", enabled=ctx.is_main),
+                      identity={"model_config": {}, "layout": None, "split_id": None}, batch_size=PER_RANK)
+    trainer.run()
+    torch.save({"weights": model.state_dict(), "rows": torch.cat(seen)}, os.path.join(out, f"rank{rank}.pt"))
+    shutdown(ctx)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_cpu_ranks_end_with_identical_weights(tmp_path):
+    mp.spawn(run, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
+    r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
+    for k in r0["weights"]:
+        assert torch.equal(r0["weights"][k], r1["weights"][k]), k
+    # disjoint shards that together cover every sampled window
+    assert set(r0["rows"].tolist()).isdisjoint(r1["rows"].tolist())
+    assert len(set(r0["rows"].tolist()) | set(r1["rows"].tolist())) == 2 * PER_RANK
+    # the averaged gradient equals one process on the whole global batch
+    torch.manual_seed(0)
+    ref = nn.Sequential(nn.Linear(5, 16), nn.Tanh(), nn.Linear(16, 1))
+    opt, sched = build_optimizer({"all": list(ref.parameters())}, OPTIM, total_steps=STEPS)
+    data = sharded_batches(0, 1)
+    for _ in range(STEPS):
+        b = next(data)
+        opt.zero_grad()
+        loss = (ref(b["x"]) - b["y"]).pow(2).mean()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(ref.parameters(), 1.0)
+        opt.step()
+        sched.step()
+    for k, v in ref.state_dict().items():
+        torch.testing.assert_close(r0["weights"][k], v, rtol=1e-5, atol=1e-6)
+    # only rank 0 wrote checkpoints and logs
+    ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    assert ckpts == ["final.pt", "last.pt"]
