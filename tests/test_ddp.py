@@ -45,7 +45,8 @@ def run(rank: int, world: int, port: int, out: str) -> None:
     opt, sched = build_optimizer({"all": list(model.parameters())}, OPTIM, total_steps=STEPS)
     seen = []
 
-    def batches():
+    def batches(start):
+        assert start == 0  # no resume here
         for b in sharded_batches(ctx.rank, ctx.world_size):
             seen.append(b.pop("rows"))
             yield b

@@ -1,6 +1,7 @@
 """The shared training loop on a small real model: schedule, EMA, NaN guard, resume equivalence."""
 from __future__ import annotations
 
+import itertools
 import math
 import random
 
@@ -46,12 +47,11 @@ class RegressionLoss(nn.Module):
         return {"loss_mse": mse, "loss_l1": 0.1 * (pred - batch["y"]).abs().mean()}
 
 
-def batches(seed: int, batch_size: int = 16):
-    """An endless seeded sampler with its own generator; numpy and python noise exercise their RNGs."""
-    gen = torch.Generator().manual_seed(seed)
-    w = torch.randn(6, 2, generator=gen)
-    while True:
-        x = torch.randn(batch_size, 6, generator=gen)
+def batches(seed: int, start: int = 0, batch_size: int = 16):
+    """An endless seeded stream from batch ``start``; numpy and python noise exercise their RNGs."""
+    w = torch.randn(6, 2, generator=torch.Generator().manual_seed(seed))
+    for k in itertools.count(start):
+        x = torch.randn(batch_size, 6, generator=torch.Generator().manual_seed(seed * 100_003 + k))
         jitter = torch.from_numpy(np.random.normal(0, 0.01, size=(batch_size, 2))).float()
         yield {"x": x, "y": x @ w + jitter + random.gauss(0, 0.01)}
 
@@ -67,7 +67,7 @@ def make_trainer(tmp_path, total=12, ckpt_every=4, nan_at=None, ema=False, seed=
     return Trainer(
         LoopConfig(total_steps=total, log_every=1, ckpt_every=ckpt_every, progress=False),
         model=model, loss=RegressionLoss(model, nan_at), optimizer=opt, scheduler=sched,
-        make_batches=lambda: batches(seed), ctx=DistContext(), run_dir=tmp_path, logger=logger,
+        make_batches=lambda start: batches(seed, start), ctx=DistContext(), run_dir=tmp_path, logger=logger,
         identity={"model_config": {"width": 32}, "layout": "toy-layout", "split_id": "split-a"},
         ema=EMA(model, 0.9) if ema else None, batch_size=16,
     )

@@ -9,8 +9,9 @@ One step:
 4. backward (DDP averages gradients), clip, check the gradient norm, AdamW step, schedule, EMA;
 5. log every ``log_every``, evaluate every ``eval_every``, checkpoint every ``ckpt_every`` (rank 0).
 
-Resume restores every state, fast-forwards a fresh iterator to the stored position, then restores
-all RNGs, so the continued loss curve equals an uninterrupted run's step for step.
+Resume restores every state, opens a fresh iterator at the stored position (the data loader's
+batch ``k`` is a pure function of its seed and ``k``), then restores all RNGs, so the continued
+loss curve equals an uninterrupted run's step for step.
 """
 from __future__ import annotations
 
@@ -88,7 +89,8 @@ class Trainer:
         model: the module whose weights are trained and checkpointed (``loss`` calls it).
         loss: module mapping a batch to a dict/TensorDict with scalar ``loss_*`` terms (summed) and
             optionally other scalars (logged).
-        make_batches: returns a fresh, seeded batch iterator (called again on resume).
+        make_batches: ``fn(start) -> iterator`` of batches ``start, start + 1, ...`` of a seeded
+            stream (``start`` > 0 on resume).
         identity: ``model_config`` (dict), ``layout`` (fingerprint) and ``split_id``, stored in and
             checked against every checkpoint.
         generators: named ``torch.Generator``s outside the global RNG (the sampler's).
@@ -97,7 +99,7 @@ class Trainer:
     """
 
     def __init__(self, cfg: LoopConfig, *, model: nn.Module, loss: nn.Module, optimizer: torch.optim.Optimizer,
-                 scheduler: torch.optim.lr_scheduler.LRScheduler, make_batches: Callable[[], Iterator],
+                 scheduler: torch.optim.lr_scheduler.LRScheduler, make_batches: Callable[[int], Iterator],
                  ctx: D.DistContext, run_dir: Path, logger: RunLogger, identity: Mapping[str, Any],
                  ema: EMA | None = None, generators: Mapping[str, torch.Generator] | None = None,
                  evaluate: Callable[[int], Mapping[str, float]] | None = None,
@@ -150,15 +152,13 @@ class Trainer:
             self.ema.load_state_dict(ckpt["ema"])
         self.step, self.batches = int(ckpt["step"]), int(ckpt["batches"])
         self.logger.history.load_state_dict(ckpt["history"], upto_step=self.step)
-        self._iter = self.make_batches()
-        for _ in range(self.batches):  # the iterator position; its own generator replays exactly
-            next(self._iter)
-        restore_rng(ckpt["rng"], self.generators)  # after the fast-forward, which may draw globally
+        self._iter = self.make_batches(self.batches)  # the iterator position
+        restore_rng(ckpt["rng"], self.generators)  # after opening the iterator, which may draw
 
     # ---- one step -------------------------------------------------------------------------------
     def _next_batch(self) -> Any:
         if self._iter is None:
-            self._iter = self.make_batches()
+            self._iter = self.make_batches(self.batches)
         batch = next(self._iter)
         self.batches += 1
         return batch.to(self.ctx.device) if hasattr(batch, "to") else batch
