@@ -1,0 +1,274 @@
+"""``DemoDataset``: a memory-mapped demonstration folder with its metadata, split and statistics.
+
+Opening a dataset reads only JSON and checks every episode file's size; the arrays are mapped
+lazily (``np.memmap``) and never loaded whole. Bad input raises ``ValueError`` naming the file:
+a truncated or corrupt episode, a schema-version mismatch, a tactile layout that differs from the
+model's, NaN in stored taxels/actions/proprio (found by ``verify`` and by the statistics pass),
+a stale split.
+"""
+from __future__ import annotations
+
+import os
+import zlib
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tensordict import TensorDict
+
+from ..layout import TactileLayout
+from . import format as fmt
+from .split import PAPER_TEST_FRACTION, Split, make_split
+from .stats import DatasetStats, compute_stats
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    index: int
+    task: str
+    task_id: int
+    setting: str
+    length: int
+    score: float
+    success: bool
+    seed: int | None
+    path: Path
+    files: dict
+
+
+@dataclass(frozen=True)
+class DatasetMeta:
+    """What a recipe needs to know about a dataset without reading its arrays."""
+
+    schema_version: int
+    tasks: tuple[str, ...]
+    instructions: dict[str, str]
+    control_dt: float
+    fps: float
+    views: tuple[str, ...]
+    image_shape: tuple[int, int, int]
+    layout: TactileLayout
+    layout_fingerprint: str
+    episode_lengths: tuple[int, ...]
+    episode_tasks: tuple[str, ...]
+
+    def instruction(self, task: str) -> str:
+        return self.instructions.get(task, task)
+
+
+class DemoDataset:
+    """A demonstration dataset folder (see ``format.py``).
+
+    Args:
+        root: the dataset folder.
+        layout: the model's tactile layout; a dataset recorded with another layout is rejected.
+        max_open_episodes: episodes whose memmaps stay open at once (an LRU bounds file handles).
+    """
+
+    def __init__(self, root: str | Path, *, layout: TactileLayout | None = None, max_open_episodes: int = 512) -> None:
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise ValueError(f"{self.root}: dataset folder does not exist")
+        meta_path = self.root / fmt.META_FILE
+        raw = fmt.read_json(meta_path, "dataset metadata")
+        fmt.check_schema_version(raw, meta_path)
+        self.episodes = self._scan_episodes(raw)
+        self.meta = DatasetMeta(
+            schema_version=raw["schema_version"],
+            tasks=tuple(raw["tasks"]),
+            instructions=dict(raw.get("instructions", {})),
+            control_dt=float(raw["control_dt"]),
+            fps=float(raw["fps"]),
+            views=tuple(raw["views"]),
+            image_shape=tuple(raw["image_shape"]),
+            layout=TactileLayout.from_dict(raw["layout"]),
+            layout_fingerprint=raw["layout_fingerprint"],
+            episode_lengths=tuple(e.length for e in self.episodes),
+            episode_tasks=tuple(e.task for e in self.episodes),
+        )
+        if layout is not None:
+            self.check_layout(layout)
+        self._open: OrderedDict[int, dict[str, np.memmap]] = OrderedDict()
+        self._max_open = max(1, int(max_open_episodes))
+        self._split: Split | None = None
+        self._stats: DatasetStats | None = None
+
+    # ---- episodes --------------------------------------------------------------------------------
+    def _scan_episodes(self, raw: dict) -> list[EpisodeInfo]:
+        folder = self.root / fmt.EPISODES_DIR
+        names = sorted(p.name for p in folder.iterdir() if p.name.startswith("ep_")) if folder.is_dir() else []
+        fields = fmt.step_fields(raw["views"], raw["image_shape"])
+        episodes = []
+        for i, name in enumerate(names):
+            if name != fmt.episode_name(i):
+                raise ValueError(f"{folder / fmt.episode_name(i)}: missing episode (found {name} instead); episodes must be contiguous")
+            episodes.append(_read_episode(folder / name, i, raw["tasks"], fields))
+        return episodes
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def num_steps(self) -> int:
+        return sum(self.meta.episode_lengths)
+
+    @property
+    def layout(self) -> TactileLayout:
+        return self.meta.layout
+
+    def arrays(self, index: int) -> dict[str, np.memmap]:
+        """Read-only memmaps of episode ``index``: ``tactile`` (T,5,120,3), ``proprio``/``action``
+        (T,18), ``score`` (T,), ``images/<view>`` (T,H,W,3) uint8."""
+        if index in self._open:
+            self._open.move_to_end(index)
+            return self._open[index]
+        ep = self.episodes[index]
+        maps = {
+            name: np.memmap(fmt.field_file(ep.path, name), dtype=f["dtype"], mode="r", shape=tuple(f["shape"]))
+            for name, f in ep.files.items()
+        }
+        self._open[index] = maps
+        if len(self._open) > self._max_open:
+            self._open.popitem(last=False)
+        return maps
+
+    def episode_td(self, index: int) -> TensorDict:
+        """Episode ``index`` as the memory-mapped TensorDict it was written as."""
+        return TensorDict.load_memmap(self.episodes[index].path)
+
+    def bytes_on_disk(self) -> int:
+        return sum(f.stat().st_size for f in self.root.rglob("*") if f.is_file())
+
+    # ---- checks ----------------------------------------------------------------------------------
+    def check_layout(self, layout: TactileLayout) -> None:
+        if layout.fingerprint() != self.meta.layout_fingerprint:
+            raise ValueError(
+                f"{self.root / fmt.META_FILE}: the dataset's tactile layout {self.meta.layout.name!r} "
+                f"(fingerprint {self.meta.layout_fingerprint}) differs from the model's layout "
+                f"{layout.name!r} (fingerprint {layout.fingerprint()})"
+            )
+
+    def verify(self) -> None:
+        """Full scan: every file's crc32 and finiteness of taxels, actions and proprio."""
+        for ep in self.episodes:
+            maps = self.arrays(ep.index)
+            for name, f in ep.files.items():
+                crc = zlib.crc32(np.ascontiguousarray(maps[name]).data) & 0xFFFFFFFF
+                if crc != f["crc32"]:
+                    raise ValueError(f"{fmt.field_file(ep.path, name)}: corrupt episode data (crc32 {crc:08x}, expected {f['crc32']:08x})")
+            _check_finite(ep, maps)
+
+    # ---- split and statistics --------------------------------------------------------------------
+    @property
+    def split(self) -> Split:
+        """The stored split; a dataset without one gets the default split, saved when writable."""
+        if self._split is None:
+            path = self.root / fmt.SPLIT_FILE
+            if path.exists():
+                split = Split.from_dict(fmt.read_json(path, "split"), path)
+                stored = sorted(split.train + split.test)
+                if stored != list(range(len(self))):
+                    raise ValueError(
+                        f"{path}: stale split: it covers {len(stored)} episodes but the dataset has {len(self)}; "
+                        "rerun the collection to its end or call retouch_rl.data.finalize_dataset(root)"
+                    )
+            else:
+                split = make_split(self.meta.episode_tasks, PAPER_TEST_FRACTION, seed=0)
+                _try_write(path, split.to_dict())
+            self._split = split
+        return self._split
+
+    @property
+    def split_id(self) -> str:
+        return self.split.split_id
+
+    @property
+    def stats(self) -> DatasetStats:
+        """Train-split statistics, cached in ``stats.json`` for the current ``split_id``."""
+        if self._stats is None:
+            path = self.root / fmt.STATS_FILE
+            stats = None
+            if path.exists():
+                d = fmt.read_json(path, "statistics")
+                if d.get("split_id") == self.split_id:
+                    stats = DatasetStats.from_dict(d)
+            if stats is None:
+                stats = self.compute_stats()
+                _try_write(path, stats.to_dict())
+            self._stats = stats
+        return self._stats
+
+    def compute_stats(self) -> DatasetStats:
+        """Stream the train episodes into statistics; every episode is checked for NaN on the way."""
+        for i in self.split.test:
+            _check_finite(self.episodes[i], self.arrays(i))
+
+        def train_arrays():
+            for i in self.split.train:
+                maps = self.arrays(i)
+                _check_finite(self.episodes[i], maps)
+                yield maps
+
+        if not self.split.train:
+            raise ValueError(f"{self.root / fmt.SPLIT_FILE}: the train split is empty")
+        return compute_stats(train_arrays(), self.split_id)
+
+
+def finalize_dataset(root: str | Path, *, test_fraction: float = PAPER_TEST_FRACTION, seed: int = 0) -> DemoDataset:
+    """(Re)write ``split.json`` and ``stats.json`` for the episodes now in ``root``."""
+    root = Path(root)
+    ds = DemoDataset(root)
+    split = make_split(ds.meta.episode_tasks, test_fraction, seed)
+    fmt.write_json_atomic(root / fmt.SPLIT_FILE, split.to_dict())
+    ds._split, ds._stats = split, None
+    fmt.write_json_atomic(root / fmt.STATS_FILE, ds.compute_stats().to_dict())
+    return DemoDataset(root)
+
+
+def _read_episode(path: Path, index: int, tasks: list[str], fields: dict) -> EpisodeInfo:
+    info = fmt.read_json(path / fmt.EPISODE_FILE, "episode metadata (truncated or corrupt episode)")
+    files = info.get("files", {})
+    missing = sorted(set(fields) - set(files))
+    if missing:
+        raise ValueError(f"{path / fmt.EPISODE_FILE}: corrupt episode: no entry for fields {missing}")
+    length = int(info.get("length", -1))
+    for name, (shape, dtype) in fields.items():
+        f = files[name]
+        want_shape = [length, *shape]
+        if f["shape"] != want_shape or f["dtype"] != dtype:
+            raise ValueError(f"{fmt.field_file(path, name)}: corrupt episode: stored {f['dtype']}{f['shape']}, expected {dtype}{want_shape}")
+        file = fmt.field_file(path, name)
+        size = os.path.getsize(file) if file.exists() else None
+        if size != f["nbytes"]:
+            raise ValueError(f"{file}: truncated or corrupt episode: {size} bytes on disk, expected {f['nbytes']}")
+    if info.get("task") not in tasks:
+        raise ValueError(f"{path / fmt.EPISODE_FILE}: task {info.get('task')!r} is not one of the dataset's tasks {tasks}")
+    return EpisodeInfo(
+        index=index,
+        task=info["task"],
+        task_id=tasks.index(info["task"]),
+        setting=info.get("setting", "standard"),
+        length=length,
+        score=float(info.get("score", 0.0)),
+        success=bool(info.get("success", False)),
+        seed=info.get("seed"),
+        path=path,
+        files={k: files[k] for k in fields},
+    )
+
+
+def _check_finite(ep: EpisodeInfo, maps: dict[str, np.ndarray]) -> None:
+    for name in fmt.FINITE_FIELDS:
+        bad = int((~np.isfinite(maps[name])).sum())
+        if bad:
+            raise ValueError(f"{fmt.field_file(ep.path, name)}: {bad} NaN/inf values in stored {name} of episode {ep.index}")
+
+
+def _try_write(path: Path, data: dict) -> None:
+    # Derived files (split, stats) are a cache of pure functions of the data: a read-only
+    # dataset still opens, it just recomputes them.
+    try:
+        fmt.write_json_atomic(path, data)
+    except OSError:
+        pass

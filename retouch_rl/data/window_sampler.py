@@ -1,0 +1,257 @@
+"""Sampling training windows from a ``DemoDataset`` split, and the batch loader recipes use.
+
+Every chunk start ``t`` in ``[0, T)`` of every episode of the split is a window (TorchRL's
+``SliceSampler`` only starts slices where the whole slice fits, which would never train the last
+15 steps of an episode; hence this sampler over the memmaps). Two modes:
+
+- ``"random"`` (training): infinite; a batch first draws a task by ``task_weights`` (default:
+  proportional to the task's windows, i.e. uniform over all windows), then a window uniformly
+  within that task. Batch ``k`` is a pure function of ``(seed, k)``, so resuming only needs the
+  batch counter (``state_dict``).
+- ``"epoch"`` (evaluation): every window exactly once per epoch, shuffled by ``(seed, epoch)``
+  or in order.
+
+DDP: the global batch of ``batch_size * world_size`` windows is drawn once and rank ``r`` takes
+its ``r``-th slice, so ranks see disjoint shards of the sampled windows.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Iterator, Mapping, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from ..schema import Keys
+from . import format as fmt
+from .augment import AugmentConfig, augment_images
+from .dataset import DemoDataset
+from .windows import read_windows
+
+
+@dataclass(frozen=True)
+class WindowIndex:
+    """All chunk starts of a set of episodes, flattened: window ``n`` -> (episode, t)."""
+
+    episodes: np.ndarray  # (E,) episode ids
+    lengths: np.ndarray  # (E,) frames per episode = windows per episode
+    starts: np.ndarray  # (E + 1,) cumulative window counts
+    tasks: np.ndarray  # (E,) task name per episode
+
+    @classmethod
+    def build(cls, dataset: DemoDataset, ids: Sequence[int]) -> "WindowIndex":
+        ids = np.asarray(sorted(ids), dtype=np.int64)
+        lengths = np.asarray([dataset.episodes[i].length for i in ids], dtype=np.int64)
+        tasks = np.asarray([dataset.episodes[i].task for i in ids], dtype=object)
+        return cls(ids, lengths, np.concatenate([[0], np.cumsum(lengths)]), tasks)
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def locate(self, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat window numbers -> (episode ids, chunk starts)."""
+        pos = np.searchsorted(self.starts, flat, side="right") - 1
+        return self.episodes[pos], flat - self.starts[pos]
+
+    def task_windows(self, task: str) -> np.ndarray:
+        """Flat window numbers of one task's episodes."""
+        rows = np.flatnonzero(self.tasks == task)
+        return np.concatenate([np.arange(self.starts[r], self.starts[r + 1]) for r in rows]) if len(rows) else np.zeros(0, np.int64)
+
+
+class WindowSampler:
+    """Flat window numbers for batch ``k`` of rank ``rank`` (see the module docstring)."""
+
+    def __init__(
+        self,
+        index: WindowIndex,
+        *,
+        batch_size: int,
+        seed: int = 0,
+        task_weights: Mapping[str, float] | str | None = None,
+        mode: str = "random",
+        shuffle: bool = True,
+        rank: int = 0,
+        world_size: int = 1,
+    ) -> None:
+        if mode not in ("random", "epoch"):
+            raise ValueError(f"mode: expected 'random' or 'epoch', got {mode!r}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size: expected >= 1, got {batch_size}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"rank: expected 0 <= rank < world_size={world_size}, got {rank}")
+        self.index, self.batch_size, self.seed, self.mode, self.shuffle = index, batch_size, seed, mode, shuffle
+        self.rank, self.world_size = rank, world_size
+        self.pools, self.weights = self._task_pools(task_weights)
+        self.batches_per_epoch = len(self._epoch_order(0)) // batch_size if mode == "epoch" else None
+        if mode == "epoch" and not self.batches_per_epoch:
+            raise ValueError(
+                f"batch_size: {batch_size} x world_size {world_size} exceeds the {len(self._epoch_order(0)) * world_size} windows of the split"
+            )
+
+    def _task_pools(self, task_weights) -> tuple[list[np.ndarray], np.ndarray]:
+        tasks = sorted(set(self.index.tasks.tolist()))
+        if task_weights is None:
+            weights = {t: 1.0 for t in tasks}
+            proportional = True
+        elif task_weights == "uniform":
+            weights, proportional = {t: 1.0 for t in tasks}, False
+        elif isinstance(task_weights, Mapping):
+            unknown = sorted(set(task_weights) - set(tasks))
+            if unknown:
+                raise ValueError(f"task_weights: tasks {unknown} have no episodes in this split; tasks present: {tasks}")
+            weights, proportional = {t: float(task_weights.get(t, 0.0)) for t in tasks}, False
+        else:
+            raise ValueError(f"task_weights: expected None, 'uniform' or a task -> weight mapping, got {task_weights!r}")
+        if any(w < 0 for w in weights.values()) or sum(weights.values()) <= 0:
+            raise ValueError(f"task_weights: expected non-negative weights with a positive sum, got {weights}")
+        pools = [self.index.task_windows(t) for t in tasks if weights[t] > 0]
+        w = np.asarray([weights[t] * (len(p) if proportional else 1.0) for t, p in zip([t for t in tasks if weights[t] > 0], pools)])
+        return pools, w / w.sum()
+
+    def _epoch_order(self, epoch: int) -> np.ndarray:
+        allowed = np.concatenate(self.pools)
+        order = np.random.default_rng([self.seed, epoch]).permutation(allowed) if self.shuffle else np.sort(allowed)
+        per_rank = len(order) // self.world_size  # equal shares: DDP ranks must run the same steps
+        return order[self.rank * per_rank : (self.rank + 1) * per_rank]
+
+    def batch(self, k: int) -> np.ndarray:
+        """Flat window numbers ``(batch_size,)`` of batch ``k`` on this rank."""
+        if self.mode == "epoch":
+            epoch, j = divmod(k, self.batches_per_epoch)
+            return self._epoch_order(epoch)[j * self.batch_size : (j + 1) * self.batch_size]
+        rng = np.random.default_rng([self.seed, k])
+        n = self.batch_size * self.world_size
+        task = rng.choice(len(self.pools), size=n, p=self.weights)
+        u = rng.random(n)
+        flat = np.empty(n, dtype=np.int64)
+        for j, pool in enumerate(self.pools):
+            sel = task == j
+            flat[sel] = pool[(u[sel] * len(pool)).astype(np.int64)]
+        return flat[self.rank * self.batch_size : (self.rank + 1) * self.batch_size]
+
+
+class WindowLoader:
+    """Iterable of TensorDict batches (keys in ``read_windows``); resumable via ``state_dict``."""
+
+    def __init__(
+        self,
+        dataset: DemoDataset,
+        sampler: WindowSampler,
+        *,
+        augment: AugmentConfig | None,
+        num_batches: int | None = None,
+        check_finite: bool = True,
+    ) -> None:
+        self.dataset, self.sampler, self.augment = dataset, sampler, augment
+        self.num_batches, self.check_finite = num_batches, check_finite
+        self.position = 0  # batches handed out so far
+
+    def __len__(self) -> int:
+        if self.num_batches is not None:
+            return self.num_batches
+        if self.sampler.batches_per_epoch is None:
+            raise TypeError("a random-mode loader without num_batches is infinite")
+        return self.sampler.batches_per_epoch
+
+    def __iter__(self) -> Iterator[TensorDict]:
+        end = None if self.num_batches is None and self.sampler.mode == "random" else self.position + len(self) - (self.position % len(self))
+        while end is None or self.position < end:
+            batch = self.get_batch(self.position)
+            self.position += 1
+            yield batch
+
+    def get_batch(self, k: int) -> TensorDict:
+        """Batch ``k`` (a pure function of the seed, rank and ``k``)."""
+        episodes, starts = self.sampler.index.locate(self.sampler.batch(k))
+        td = read_windows(self.dataset, episodes, starts)
+        if self.check_finite:
+            self._check_finite(td)
+        if self.augment is not None:
+            g = torch.Generator().manual_seed(int(np.random.default_rng([self.sampler.seed, k, self.sampler.rank, 1]).integers(2**62)))
+            images = augment_images({v: td[Keys.IMAGES, v] for v in self.dataset.meta.views}, self.augment, g)
+            for v, x in images.items():
+                td[Keys.IMAGES, v] = x
+        return td
+
+    def _check_finite(self, td: TensorDict) -> None:
+        # The statistics pass already checked every stored episode; this cheap check of each
+        # window's own frames catches files changed since (the offset/future frames overlap them).
+        for key, field in ((Keys.ACTION_CHUNK, "action"), (Keys.TACTILE_WINDOW, "tactile"), (Keys.PROPRIO, "proprio")):
+            x = td[key]
+            ok = torch.isfinite(x.flatten(1)).all(1)
+            if not ok.all():
+                i = int((~ok).nonzero()[0])
+                ep = self.dataset.episodes[int(td[Keys.EPISODE][i])]
+                raise ValueError(f"{fmt.field_file(ep.path, field)}: NaN/inf in stored {field} of episode {ep.index} near step {int(td[Keys.STEP][i])}")
+
+    def state_dict(self) -> dict:
+        return {"position": self.position, "seed": self.sampler.seed, "rank": self.sampler.rank}
+
+    def load_state_dict(self, state: Mapping) -> None:
+        if state.get("seed") != self.sampler.seed:
+            raise ValueError(f"loader state: saved with seed {state.get('seed')}, this loader has seed {self.sampler.seed}")
+        self.position = int(state["position"])
+
+
+def make_window_loader(
+    dataset: DemoDataset,
+    split: str = "train",
+    batch_size: int = 32,
+    seed: int = 0,
+    task_weights: Mapping[str, float] | str | None = None,
+    augment: bool | AugmentConfig = True,
+    rank: int = 0,
+    world_size: int = 1,
+    *,
+    mode: str = "random",
+    shuffle: bool = True,
+    num_batches: int | None = None,
+    check_finite: bool = True,
+) -> WindowLoader:
+    """A loader of window batches from ``split`` of ``dataset`` (see the module docstring).
+
+    ``task_weights``: None (proportional to data), ``"uniform"``, or ``{task: weight}`` (tasks not
+    listed get weight 0, which also selects tasks). ``augment``: True for SPEC 6 defaults, an
+    ``AugmentConfig``, or False.
+    """
+    ids = dataset.split.ids(split)
+    if not ids:
+        raise ValueError(f"{dataset.root / fmt.SPLIT_FILE}: the {split!r} split is empty ({len(dataset)} episodes in the dataset)")
+    sampler = WindowSampler(
+        WindowIndex.build(dataset, ids),
+        batch_size=batch_size,
+        seed=seed,
+        task_weights=task_weights,
+        mode=mode,
+        shuffle=shuffle,
+        rank=rank,
+        world_size=world_size,
+    )
+    aug = AugmentConfig() if augment is True else (augment or None)
+    return WindowLoader(dataset, sampler, augment=aug, num_batches=num_batches, check_finite=check_finite)
+
+
+def loader_from_config(cfg: Mapping, *, split: str = "train", rank: int = 0, world_size: int = 1, **overrides) -> WindowLoader:
+    """Build a loader from a ``configs/data`` group entry (``dir``, ``batch_size``, ``seed``,
+    ``task_weights``, ``augment``, ``mode``...)."""
+    cfg = {**dict(cfg), **overrides}
+    aug = cfg.get("augment", True)
+    if isinstance(aug, Mapping):
+        aug = AugmentConfig(**{k: v for k, v in aug.items() if k != "enabled"}) if aug.get("enabled", True) else False
+    tw = cfg.get("task_weights")
+    dataset = DemoDataset(cfg["dir"])
+    return make_window_loader(
+        dataset,
+        split,
+        batch_size=int(cfg.get("batch_size", 32)),
+        seed=int(cfg.get("seed", 0)),
+        task_weights=dict(tw) if isinstance(tw, Mapping) else tw,
+        augment=aug,
+        rank=rank,
+        world_size=world_size,
+        mode=cfg.get("mode", "random"),
+        shuffle=bool(cfg.get("shuffle", True)),
+        num_batches=cfg.get("num_batches"),
+    )
