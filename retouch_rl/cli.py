@@ -1,0 +1,170 @@
+"""``retouch-rl <recipe> [hydra overrides...]``: one console script for every recipe.
+
+Recipes are found by convention, not by a registry: the recipe ``foo-bar`` (or ``foo_bar``) is the
+module ``retouch_rl/recipes/foo_bar.py``, whose docstring's first line is its help text (read with
+``ast``, so listing imports nothing) and whose ``main(cfg)`` runs it; its Hydra config is
+``foo_bar.yaml`` in the config module ``retouch_rl.configs`` (the repository's ``configs/``).
+
+Overrides are checked with Hydra's compose API before the run, so an unknown recipe or a bad
+override is one line on stderr and exit status 2. The run itself goes through ``hydra.main``, so
+``-m``/``--multirun`` sweeps and Hydra's flags (``--cfg job``, ...) work; run folders go under
+``runs/`` in the working directory.
+"""
+from __future__ import annotations
+
+import ast
+import importlib
+import sys
+from importlib import resources
+from typing import Sequence
+
+CONFIG_MODULE = "retouch_rl.configs"
+RECIPE_PACKAGE = "retouch_rl.recipes"
+RUNS_DIR = "runs"
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """A one-line user error: printed without a traceback, exit status 2."""
+
+
+def recipe_module_name(name: str) -> str:
+    """``show-env`` and ``show_env`` both name the module ``show_env``."""
+    return name.replace("-", "_")
+
+
+def discover_recipes() -> dict[str, str]:
+    """``{recipe name (with dashes): first docstring line}`` of every module in ``retouch_rl/recipes``."""
+    found = {}
+    for entry in sorted(resources.files(RECIPE_PACKAGE).iterdir(), key=lambda p: p.name):
+        stem, _, ext = entry.name.rpartition(".")
+        if ext != "py" or not stem or stem.startswith("_"):
+            continue
+        doc = ast.get_docstring(ast.parse(entry.read_text(encoding="utf-8"))) or ""
+        found[stem.replace("_", "-")] = doc.strip().splitlines()[0] if doc.strip() else ""
+    return found
+
+
+def usage(recipes: dict[str, str]) -> str:
+    width = max((len(n) for n in recipes), default=0)
+    lines = [
+        "usage: retouch-rl <recipe> [hydra overrides...]   (e.g. retouch-rl layout-info layout=<file>)",
+        "       retouch-rl <recipe> -m key=a,b             (Hydra multirun sweep)",
+        "       retouch-rl <recipe> --cfg job              (print the composed config)",
+        "",
+        "recipes:",
+    ]
+    lines += [f"  {name.ljust(width)}  {text}" for name, text in recipes.items()]
+    return "\n".join(lines)
+
+
+def _split_args(args: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Separate Hydra's flags from the overrides; flags first, as Hydra's own parser expects."""
+    from hydra._internal.utils import get_args_parser
+
+    parsed, unknown = get_args_parser().parse_known_intermixed_args(list(args))
+    if unknown:
+        raise UsageError(f"unknown option {unknown[0]!r} (see retouch-rl --help)")
+    flags = list(args)
+    for override in parsed.overrides:
+        flags.remove(override)
+    return flags, list(parsed.overrides)
+
+
+def _candidates(overrides: list[str]) -> list[tuple[str, list[str]]]:
+    """Every override with each of its sweep values spelled out: ``[(original, [concrete...])]``."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import OverrideParseException
+
+    parser = OverridesParser.create()
+    out = []
+    for text in overrides:
+        try:
+            (override,) = parser.parse_overrides([text])
+        except OverrideParseException as err:
+            raise UsageError(f"bad override {text!r}: {str(err).splitlines()[0]}") from None
+        if override.is_sweep_override():
+            key = override.get_key_element()
+            out.append((text, [f"{key}={value}" for value in override.sweep_string_iterator()]))
+        else:
+            out.append((text, [text]))
+    return out
+
+
+def validate(config_name: str, overrides: list[str]) -> None:
+    """Compose the config with each override (and each sweep value) in turn; name the first bad one."""
+    from hydra import compose, initialize_config_module
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    candidates = _candidates(overrides)
+    with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
+        try:
+            compose(config_name=config_name)
+        except (HydraException, OmegaConfBaseException) as err:
+            raise UsageError(f"config {config_name}.yaml: {str(err).splitlines()[0]}") from None
+        accepted: list[str] = []
+        for text, concrete in candidates:
+            for value in concrete:
+                try:
+                    compose(config_name=config_name, overrides=accepted + [value], return_hydra_config=True)
+                except (HydraException, OmegaConfBaseException, ValueError) as err:
+                    raise UsageError(f"bad override {text!r}: {_first_line(err)}") from None
+            accepted.append(concrete[0])
+
+
+def _first_line(err: Exception) -> str:
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return " ".join(lines[:2]) if lines else type(err).__name__
+
+
+def _run_dir_overrides(recipe: str, overrides: list[str]) -> list[str]:
+    """Put Hydra's run and sweep folders under ``runs/`` unless the user chose them."""
+    stamp = "${now:%Y-%m-%d}/${now:%H-%M-%S}"
+    extra = []
+    if not any(o.startswith("hydra.run.dir=") for o in overrides):
+        extra.append(f"hydra.run.dir={RUNS_DIR}/{recipe}/{stamp}")
+    if not any(o.startswith("hydra.sweep.dir=") for o in overrides):
+        extra.append(f"hydra.sweep.dir={RUNS_DIR}/multirun/{recipe}/{stamp}")
+    return extra
+
+
+def run_recipe(name: str, args: Sequence[str]) -> None:
+    """Validate, then run recipe ``name`` through ``hydra.main`` with ``args`` as its command line."""
+    import hydra
+
+    recipes = discover_recipes()
+    module_name = recipe_module_name(name)
+    if module_name.replace("_", "-") not in recipes:
+        raise UsageError(f"unknown recipe {name!r}; available: {', '.join(recipes) or '(none)'}")
+    flags, overrides = _split_args(args)
+    if not {"--help", "-h", "--hydra-help", "--info", "-i"} & set(flags):
+        validate(module_name, overrides)
+    recipe = importlib.import_module(f"{RECIPE_PACKAGE}.{module_name}")
+    if not callable(getattr(recipe, "main", None)):
+        raise UsageError(f"recipe {name!r} defines no main(cfg)")
+    task = hydra.main(config_path=f"pkg://{CONFIG_MODULE}", config_name=module_name, version_base="1.3")(recipe.main)
+    saved = sys.argv
+    sys.argv = [f"retouch-rl {module_name.replace('_', '-')}", *flags, *_run_dir_overrides(module_name, overrides), *overrides]
+    try:
+        task()
+    finally:
+        sys.argv = saved
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``retouch-rl`` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage(discover_recipes()))
+        return 0 if argv else EXIT_USAGE
+    try:
+        run_recipe(argv[0], argv[1:])
+    except UsageError as err:
+        print(f"retouch-rl: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
