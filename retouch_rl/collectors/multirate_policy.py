@@ -1,0 +1,208 @@
+"""The multi-rate ReTouch policy as a TorchRL policy module [SPEC 5].
+
+``MultiRatePolicy`` wraps any object with the ``ReTouchPolicy`` interface (``full_pass(td)``,
+``refine(td, offset, update_latents)``, ``state_spec()``) and turns it into a per-step policy that
+any TorchRL collector can run. Per env and per step it:
+
+1. lands the in-flight result whose latency has elapsed (see ``schedules`` and ``latency``);
+2. calls ``full_pass`` on the envs that start a chunk, and ``refine`` on the envs at a
+   refinement offset, each batched over exactly those envs by index selection;
+3. emits ``action``: the chunk's action at the env's phase, or the held last command.
+
+All state lives in the rollout TensorDict under ``Keys.POLICY`` and is registered with a
+``TensorDictPrimer`` (``make_tensordict_primer()``), so partial resets re-initialise exactly the
+envs that reset. State is written out of place: step tensors share storage, and an in-place write
+would change steps the collector already stored.
+
+Shapes (B envs; an unbatched env is treated as B = 1):
+  in:  ``proprio`` (B, 18), ``tactile_window`` (B, 10, 5, 120, 3), the images / instruction the
+       wrapped policy reads, and the state below.
+  out: ``action`` (B, 18) and the state: C's ``state_spec()`` keys (context, chunk_state, noise,
+       latents (B, 20, D)), ``chunk`` (B, 16, 18), the clock fields of ``schedules`` (B,),
+       ``last_action`` (B, 18), ``pending_chunk`` (B, 16, 18), ``pending_latents`` (B, 20, D).
+"""
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import TensorDictPrimer
+
+from retouch_rl.collectors import schedules as S
+from retouch_rl.collectors.latency import LatencyConfig, LatencyModel
+from retouch_rl.schema import HORIZON, STATE_DIM, Keys
+
+CONTROL_DT = 0.02  # the env's default control period (50 Hz); pass the env's own value
+LAST_ACTION = (Keys.POLICY, "last_action")
+PENDING_CHUNK = (Keys.POLICY, "pending_chunk")
+PENDING_LATENTS = (Keys.POLICY, "pending_latents")
+# Keys the wrapped policy's full pass writes and we carry across steps (besides CONTEXT).
+_PASS_KEYS = (Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS, Keys.CHUNK)
+
+
+def clock_key(name: str) -> tuple[str, str]:
+    """The TensorDict key of a clock field; ``phase`` is the schema's ``Keys.PHASE``."""
+    return Keys.PHASE if name == "phase" else (Keys.POLICY, name)
+
+
+def _policy_subspec(spec: Composite) -> Composite:
+    """Accept C's ``state_spec()`` with or without the leading ``policy`` level."""
+    return spec[Keys.POLICY] if Keys.POLICY in spec.keys() else spec
+
+
+def _scatter(base: Any, idx: torch.Tensor | None, value: Any) -> Any:
+    """Out-of-place ``base[idx] = value`` for a tensor or a TensorDict (``idx=None``: all rows)."""
+    if idx is None:
+        return value
+    if isinstance(base, TensorDictBase):
+        return base.apply(lambda b, v: b.index_put((idx,), v.to(b.dtype)), value)
+    return base.index_put((idx,), value.to(base.dtype))
+
+
+def _rows(mask: torch.Tensor) -> torch.Tensor | None:
+    """Indices of the selected envs, or ``None`` when all are selected (no copy needed)."""
+    return None if bool(mask.all()) else mask.nonzero().squeeze(-1)
+
+
+class MultiRatePolicy(TensorDictModuleBase):
+    """Run a ReTouch-style policy at chunk rate with intra-chunk refinement, in sim time."""
+
+    def __init__(
+        self,
+        policy: torch.nn.Module,
+        schedule: str = "blocking",
+        *,
+        offsets: tuple[int, ...] | None = None,
+        latency: LatencyConfig | None = None,
+        control_dt: float = CONTROL_DT,
+        seed: int = 0,
+    ) -> None:
+        super().__init__()
+        for name in ("full_pass", "refine", "state_spec"):
+            if not callable(getattr(policy, name, None)):
+                raise ValueError(f"policy: expected an object with a {name}() method, got {type(policy).__name__}")
+        self.policy = policy
+        self.schedule = S.make_schedule(schedule, offsets)
+        variant = getattr(getattr(policy, "cfg", None), "variant", "full")
+        S.check_variant(self.schedule, variant)
+        self.latency = LatencyModel(latency or LatencyConfig(), control_dt)
+        self.seed = int(seed)
+        self._gen: torch.Generator | None = None
+        self._state_spec = self._build_state_spec()
+        self.in_keys = [Keys.PROPRIO, Keys.TACTILE_WINDOW, *self._state_keys()]
+        self.out_keys = [Keys.ACTION, *self._state_keys()]
+
+    # --- state spec and primer -----------------------------------------------------------
+    def _build_state_spec(self) -> Composite:
+        inner = _policy_subspec(self.policy.state_spec()).clone()
+        latents = inner[Keys.LATENTS[1]]
+        if Keys.CHUNK[1] not in inner.keys():
+            inner[Keys.CHUNK[1]] = Unbounded((HORIZON, STATE_DIM))
+        inner[LAST_ACTION[1]] = Unbounded((STATE_DIM,))
+        inner[PENDING_CHUNK[1]] = Unbounded((HORIZON, STATE_DIM))
+        inner[PENDING_LATENTS[1]] = Unbounded(latents.shape, dtype=latents.dtype)
+        for name in S.CLOCK_FIELDS:
+            dtype = S.CLOCK_DTYPES.get(name, torch.int64)
+            if name == "phase":
+                inner[name] = Bounded(0, HORIZON - 1, (), dtype=dtype)
+            else:
+                inner[name] = Unbounded((), dtype=dtype)
+        return Composite({Keys.POLICY: inner})
+
+    def state_spec(self) -> Composite:
+        """Unbatched spec of everything carried under ``Keys.POLICY``."""
+        return self._state_spec.clone()
+
+    def _state_keys(self) -> list[tuple[str, ...]]:
+        return [k for k in self._state_spec.keys(True, True)]
+
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The primer that creates (and on reset re-zeros) the carried state."""
+        return TensorDictPrimer(self.state_spec(), expand_specs=True)
+
+    # --- noise ---------------------------------------------------------------------------
+    def _noise(self, n: int) -> torch.Tensor:
+        """(n, 16, 18) flow-matching noise from the wrapper's own seeded generator."""
+        if self._gen is None:  # created lazily so the module pickles into collector workers
+            self._gen = torch.Generator().manual_seed(self.seed)
+        return torch.randn((n, HORIZON, STATE_DIM), generator=self._gen)
+
+    def reset_rng(self, seed: int | None = None) -> None:
+        """Restart the noise stream (e.g. between evaluation runs)."""
+        self.seed = self.seed if seed is None else int(seed)
+        self._gen = None
+
+    # --- one step ------------------------------------------------------------------------
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        unbatched = tensordict.batch_dims == 0
+        work = tensordict.unsqueeze(0) if unbatched else tensordict
+        if work.batch_dims != 1:
+            raise ValueError(f"tensordict: expected batch_size (B,) or (), got {tuple(tensordict.batch_size)}")
+        state = work.get(Keys.POLICY).copy()  # shallow: entries get replaced, never written into
+        clock = {n: state.get(clock_key(n)[1]) for n in S.CLOCK_FIELDS}
+        proprio = work.get(Keys.PROPRIO)
+        # The command held while the first chunk is computed is the pose the episode started in.
+        last = torch.where(clock["active"][:, None], state.get(LAST_ACTION[1]), proprio)
+
+        clock = S.plan_step(
+            clock,
+            self.schedule,
+            on_land=lambda mask: self._land(state, mask),
+            on_full=lambda mask: self._full_pass(work, state, mask),
+            on_refine=lambda offset, mask: self._refine(work, state, offset, mask),
+        )
+        hold = S.holding(clock, self.schedule)
+        chunk = state.get(Keys.CHUNK[1])
+        planned = chunk.gather(1, clock["phase"].view(-1, 1, 1).expand(-1, 1, STATE_DIM)).squeeze(1)
+        action = torch.where(hold[:, None], last, planned)
+        clock = S.advance(clock, self.schedule)
+
+        state.set(LAST_ACTION[1], action)
+        for name, value in clock.items():
+            state.set(clock_key(name)[1], value)
+        out = state.empty(recurse=False).set(Keys.POLICY, state).set(Keys.ACTION, action)
+        out = out.squeeze(0) if unbatched else out
+        tensordict.update(out)
+        return tensordict
+
+    def _land(self, state: TensorDictBase, mask: torch.Tensor) -> None:
+        """Swap the landed refinement results of ``mask`` envs into the current chunk and latents."""
+        for key, pending in ((Keys.CHUNK, PENDING_CHUNK), (Keys.LATENTS, PENDING_LATENTS)):
+            now = state.get(key[1])
+            m = mask.view(-1, *([1] * (now.ndim - 1)))
+            state.set(key[1], torch.where(m, state.get(pending[1]), now))
+
+    def _select(self, work: TensorDictBase, state: TensorDictBase, idx: torch.Tensor | None) -> TensorDictBase:
+        """The envs ``idx`` of the step td, with the current (partly updated) state."""
+        view = work.copy().set(Keys.POLICY, state.copy())
+        return view if idx is None else view[idx]
+
+    def _full_pass(self, work: TensorDictBase, state: TensorDictBase, due: torch.Tensor) -> int:
+        """Run ``full_pass`` on the ``due`` envs with fresh noise; return its latency in steps."""
+        idx = _rows(due)
+        sub = self._select(work, state, idx)
+        sub.set(Keys.NOISE, self._noise(sub.batch_size[0]))
+        start = time.perf_counter()
+        out = self.policy.full_pass(sub)
+        steps = self.latency.steps(True, time.perf_counter() - start)
+        inner = self._state_spec[Keys.POLICY]
+        for key in (Keys.CONTEXT, *_PASS_KEYS):
+            if key[1] in inner.keys():
+                state.set(key[1], _scatter(state.get(key[1]), idx, out.get(key)))
+        return steps
+
+    def _refine(self, work: TensorDictBase, state: TensorDictBase, offset: int, due: torch.Tensor) -> int:
+        """Run ``refine`` on the ``due`` envs; its result waits as pending until it lands."""
+        idx = _rows(due)
+        sub = self._select(work, state, idx)
+        start = time.perf_counter()
+        out = self.policy.refine(sub, offset, update_latents=self.schedule.update_latents)
+        steps = self.latency.steps(False, time.perf_counter() - start)
+        state.set(PENDING_CHUNK[1], _scatter(state.get(PENDING_CHUNK[1]), idx, out.get(Keys.CHUNK)))
+        state.set(PENDING_LATENTS[1], _scatter(state.get(PENDING_LATENTS[1]), idx, out.get(Keys.LATENTS)))
+        return steps
