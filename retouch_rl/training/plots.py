@@ -32,21 +32,27 @@ def _save(fig, path: Path) -> Path:
 
 
 def plot_loss_curves(history: MetricHistory, path: str | Path, prefix: str = "loss") -> Path:
-    """One panel per metric whose name starts with ``prefix`` (train and eval), log-scale y."""
-    names = sorted(k for k in history.points if k.split("/")[-1].startswith(prefix) or k.startswith(prefix))
+    """One panel per loss term: the training curve and, when logged, the held-out ``eval/<term>``."""
+    names = sorted(k for k in history.points if k.startswith(prefix))
+    names += sorted(k[5:] for k in history.points if k.startswith(f"eval/{prefix}") and k[5:] not in names)
     if not names:
         raise ValueError(f"plot_loss_curves: no metric starting with {prefix!r} in {sorted(history.points)}")
     cols = min(3, len(names))
     rows = (len(names) + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.0 * rows), squeeze=False)
     for ax, name in zip(axes.flat, names):
-        steps, values = history.series(name)
-        ax.plot(steps, values, lw=1.2)
-        if all(v > 0 for v in values):
+        positive = True
+        for label, key, style in (("train", name, "-"), ("held-out", f"eval/{name}", "o--")):
+            steps, values = history.series(key)
+            if steps:
+                ax.plot(steps, values, style, lw=1.2, ms=3, label=label)
+                positive = positive and all(v > 0 for v in values)
+        if positive:
             ax.set_yscale("log")
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(names):]:
         ax.axis("off")
     fig.tight_layout()

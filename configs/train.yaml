@@ -1,0 +1,30 @@
+# retouch-rl train: stage 2, one policy over the tasks of a demonstration dataset [SPEC 3-6].
+# Example: retouch-rl train data.dir=data/xht_sim model=small variant=full tpe_init=runs/pretrain_tpe/<run>/encoder.safetensors
+# Sweep:   retouch-rl train -m data.dir=... variant=full,no_tpe,pi0
+defaults:
+  - model: small      # tiny | small | paper (PolicyConfig presets, helper C)
+  - variant: full     # full and every ablation/baseline of SPEC 9
+  - data: default     # data.dir, augmentation, task weights (helper D)
+  - optim: small      # AdamW + warmup + cosine; optim=paper is the paper's 2.5e-5 -> 2.5e-6
+  - logger: wandb     # wandb offline + CSV; logger=csv for CSV only
+  - _self_
+
+seed: 0
+device: auto          # auto | cpu | cuda
+precision: auto       # auto: bf16 autocast where the device has it, float32 on CPU | bf16 | fp32
+steps: 2000           # optimizer steps (paper: 80k)
+batch_size: 8         # per rank (paper: 8 global)
+tasks: null           # null: every task in the data; or a list, e.g. [BottleGrasp, SpongeWipe]
+tpe_init: null        # stage-1 encoder (pretrain_tpe's encoder.safetensors); null: TPE from scratch
+freeze_tpe_steps: 500 # TPE copies held at lr 0 for these first steps (paper: 5000)
+ema:
+  enabled: false
+  decay: 0.999
+log_every: 10
+ckpt_every: 500       # periodic checkpoint (a multiple of log_every); a final one is always written
+eval_every: 500       # held-out losses (also at the end); 0: only at the end
+eval_batches: 4
+find_unused_parameters: false  # DDP: set true only for a variant with parameters unused by the loss
+progress: true
+resume: false         # true: continue the run in out_dir from checkpoints/last.pt
+out_dir: null         # null: Hydra's run folder (runs/train/<date>/<time>)

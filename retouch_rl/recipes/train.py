@@ -1,0 +1,115 @@
+"""Stage 2: train one ReTouch policy (or a variant/baseline) on demonstrations [SPEC 3-6].
+
+``retouch-rl train data.dir=<dir> model=<tiny|small|paper> variant=<name> [steps=N tasks=[...]]``
+
+Both experts' Tactile-Patch Encoders start from stage 1 (``tpe_init=<run>/encoder.safetensors``)
+and stay frozen for ``freeze_tpe_steps`` (*paper* 5k); AdamW + warmup + cosine; bf16 autocast on
+GPUs that have it, float32 on CPU; optional EMA; ``resume=true out_dir=<run>`` continues a killed
+run step for step; under ``torchrun`` it trains with DDP. Outputs in the run folder: ``config.yaml``,
+``checkpoints/{last,final}.pt``, ``policy.safetensors`` (deployable FAE), ``loss_curves.png``, logs.
+"""
+from __future__ import annotations
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from retouch_rl.modules.configuration import PolicyConfig
+from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.objectives.policy_loss import ReTouchLoss
+from retouch_rl.training import distributed as D
+from retouch_rl.training.checkpoint import plain
+from retouch_rl.training.data import batches_from, heldout_batches, open_dataset, train_loader
+from retouch_rl.training.ema import EMA
+from retouch_rl.training.logging import RunLogger
+from retouch_rl.training.optim import build_optimizer
+from retouch_rl.training.plots import plot_loss_curves
+from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything
+from retouch_rl.training.trainer import LoopConfig, Trainer
+
+
+def make_policy(cfg: DictConfig, dataset) -> ReTouchPolicy:
+    """The policy for ``cfg.model``/``cfg.variant`` with the dataset's layout and statistics."""
+    policy = ReTouchPolicy(PolicyConfig.from_dict(cfg.model, cfg.variant), layout=dataset.layout)
+    if cfg.tpe_init:
+        policy.load_pretrained_tpe(cfg.tpe_init)  # stage-1 weights into both experts' TPE copies
+    policy.set_normalization(dataset.stats)  # this dataset's train-split statistics
+    return policy
+
+
+def param_groups(policy: ReTouchPolicy) -> dict[str, list[torch.nn.Parameter]]:
+    """``tpe``: the experts' tactile encoders (frozen first); ``policy``: everything else."""
+    tpe = {id(p) for enc in policy.tactile_encoders() for p in enc.parameters()}
+    return {"tpe": [p for p in policy.parameters() if id(p) in tpe],
+            "policy": [p for p in policy.parameters() if id(p) not in tpe]}
+
+
+def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.device):
+    """Held-out loss terms on fixed test batches with fixed noise (comparable across steps)."""
+
+    def evaluate(step: int) -> dict[str, float]:
+        state = loss.generator.get_state()
+        loss.generator.manual_seed(seed)
+        sums: dict[str, float] = {}
+        for b in batches:
+            for k, v in loss(b.to(device)).items():
+                if k.startswith("loss_"):
+                    sums[f"eval/{k}"] = sums.get(f"eval/{k}", 0.0) + v.item() / len(batches)
+        loss.generator.set_state(state)
+        sums["eval/loss"] = sum(sums.values())
+        return sums
+
+    return evaluate
+
+
+def main(cfg: DictConfig) -> None:
+    PolicyConfig.from_dict(cfg.model, cfg.variant)  # an unknown variant or field fails first
+    ctx = D.init_distributed(cfg.device)
+    run_dir = resolve_run_dir(cfg, "train")
+    resume_from = check_run_dir(run_dir, bool(cfg.resume))
+    dataset = open_dataset(cfg.data)
+    seed_everything(cfg.seed)
+    policy = make_policy(cfg, dataset).to(ctx.device)
+    loss = ReTouchLoss(policy, seed=cfg.seed + 1_000_003 * ctx.rank).to(ctx.device)
+    groups = param_groups(policy)
+    has_tpe = bool(groups["tpe"])
+    optimizer, scheduler = build_optimizer(groups, cfg.optim, cfg.steps,
+                                           frozen_steps={"tpe": cfg.freeze_tpe_steps} if has_tpe else None)
+    loader = train_loader(cfg.data, dataset, batch_size=cfg.batch_size, seed=cfg.seed, tasks=cfg.tasks,
+                          rank=ctx.rank, world_size=ctx.world_size)
+    if ctx.is_main:
+        save_config(cfg, run_dir)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    logger = RunLogger(cfg.logger, run_dir, f"train-{policy.cfg.preset}-{policy.cfg.variant}", enabled=ctx.is_main,
+                       config=resolved)
+    trainer = Trainer(
+        LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
+                   grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
+                   find_unused_parameters=cfg.find_unused_parameters),
+        model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=batches_from(loader),
+        ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
+        identity={"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
+                  "split_id": dataset.split_id},
+        ema=EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None,
+        generators={"loss": loss.generator},
+        evaluate=make_evaluate(loss, heldout_batches(dataset, cfg.batch_size, cfg.eval_batches), cfg.seed, ctx.device),
+        extra_state=lambda: {"config": plain(resolved)},
+    )
+    if resume_from is not None:
+        trainer.resume(resume_from)
+    try:
+        trainer.run()
+        if ctx.is_main:
+            finish(trainer, policy, run_dir)
+    finally:
+        logger.close()
+        D.shutdown(ctx)
+
+
+def finish(trainer: Trainer, policy: ReTouchPolicy, run_dir) -> None:
+    """Plots and the deployable export (EMA weights when EMA is on)."""
+    plot_loss_curves(trainer.logger.history, run_dir / "loss_curves.png")
+    if trainer.ema is not None:
+        with trainer.ema.swapped_into(policy):
+            policy.export_deployable(run_dir / "policy.safetensors")
+    else:
+        policy.export_deployable(run_dir / "policy.safetensors")

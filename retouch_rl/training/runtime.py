@@ -1,0 +1,66 @@
+"""Run set-up shared by the recipes: run folder, resolved config, seeding, early input checks.
+
+Everything here runs before any compute is spent, so bad input (a missing dataset, an existing run
+without ``resume=true``, a resume without a checkpoint) fails in the first second.
+"""
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+
+def resolve_run_dir(cfg: DictConfig, recipe: str) -> Path:
+    """``out_dir`` if set, else Hydra's run folder (``hydra.run.dir``), else ``runs/<recipe>/<time>``."""
+    if cfg.get("out_dir"):
+        return Path(cfg.out_dir)
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except ValueError:  # composed outside hydra.main (tests, notebooks)
+        return Path("runs") / recipe / time.strftime("%Y-%m-%d_%H-%M-%S")
+
+
+def check_run_dir(run_dir: Path, resume: bool) -> Path | None:
+    """The checkpoint to resume from (None for a fresh run); refuse to silently overwrite a run."""
+    last = run_dir / "checkpoints" / "last.pt"
+    if resume and not last.is_file():
+        raise FileNotFoundError(f"resume=true: no checkpoint at {last}; point out_dir at the run to continue")
+    if not resume and last.is_file():
+        raise FileExistsError(
+            f"out_dir {run_dir} already holds a run ({last}); pass resume=true to continue it or choose another out_dir"
+        )
+    return last if resume else None
+
+
+def save_config(cfg: DictConfig, run_dir: Path) -> Path:
+    """Store the resolved config with the run (``config.yaml``), atomically."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "config.yaml"
+    fd, tmp = tempfile.mkstemp(prefix=".config.", suffix=".yaml", dir=run_dir)
+    with os.fdopen(fd, "w") as f:
+        f.write(OmegaConf.to_yaml(cfg, resolve=True))
+    os.replace(tmp, path)
+    return path
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def check_data_dir(path: str | None) -> Path:
+    if not path:
+        raise ValueError("data.dir: no dataset given; pass data.dir=<folder written by `retouch-rl collect`>")
+    p = Path(path)
+    if not p.is_dir():
+        raise FileNotFoundError(f"data.dir: dataset folder {p} does not exist")
+    return p
