@@ -162,6 +162,14 @@ class WindowLoader:
             self.position += 1
             yield batch
 
+    def batches(self, start: int = 0) -> Iterator[TensorDict]:
+        """Batches ``start, start + 1, ...`` without end (epochs follow each other in epoch mode);
+        a resumed run passes the number of batches it already consumed."""
+        k = int(start)
+        while True:
+            yield self.get_batch(k)
+            k += 1
+
     def get_batch(self, k: int) -> TensorDict:
         """Batch ``k`` (a pure function of the seed, rank and ``k``)."""
         episodes, starts = self.sampler.index.locate(self.sampler.batch(k))
