@@ -67,6 +67,8 @@ class DemoDataset:
     """
 
     def __init__(self, root: str | Path, *, layout: TactileLayout | None = None, max_open_episodes: int = 512) -> None:
+        if root is None or str(root) == "":
+            raise ValueError("dataset root: expected a folder path, got none")
         self.root = Path(root)
         if not self.root.is_dir():
             raise ValueError(f"{self.root}: dataset folder does not exist")

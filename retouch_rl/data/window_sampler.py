@@ -241,15 +241,19 @@ def make_window_loader(
     return WindowLoader(dataset, sampler, augment=aug, num_batches=num_batches, check_finite=check_finite)
 
 
-def loader_from_config(cfg: Mapping, *, split: str = "train", rank: int = 0, world_size: int = 1, **overrides) -> WindowLoader:
+def loader_from_config(
+    cfg: Mapping, *, split: str = "train", rank: int = 0, world_size: int = 1, dataset: DemoDataset | None = None, **overrides
+) -> WindowLoader:
     """Build a loader from a ``configs/data`` group entry (``dir``, ``batch_size``, ``seed``,
-    ``task_weights``, ``augment``, ``mode``...)."""
+    ``task_weights``, ``augment``, ``mode``...); ``dataset`` reuses an already opened one."""
     cfg = {**dict(cfg), **overrides}
+    if dataset is None and not cfg.get("dir"):
+        raise ValueError("data.dir: no dataset folder given; pass data.dir=<folder written by `retouch-rl collect`>")
     aug = cfg.get("augment", True)
     if isinstance(aug, Mapping):
         aug = AugmentConfig(**{k: v for k, v in aug.items() if k != "enabled"}) if aug.get("enabled", True) else False
     tw = cfg.get("task_weights")
-    dataset = DemoDataset(cfg["dir"])
+    dataset = dataset if dataset is not None else DemoDataset(cfg["dir"])
     return make_window_loader(
         dataset,
         split,
