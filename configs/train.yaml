@@ -25,6 +25,7 @@ ckpt_every: 500       # periodic checkpoint (a multiple of log_every); a final o
 eval_every: 500       # held-out losses (also at the end); 0: only at the end
 eval_batches: 4
 find_unused_parameters: false  # DDP: set true only for a variant with parameters unused by the loss
+check_ranks_every: 0  # DDP: every N steps assert all ranks hold identical weights (0: off)
 progress: true
 resume: false         # true: continue the run in out_dir from checkpoints/last.pt
 out_dir: null         # null: Hydra's run folder (runs/train/<date>/<time>)

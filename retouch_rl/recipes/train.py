@@ -84,7 +84,7 @@ def main(cfg: DictConfig) -> None:
     trainer = Trainer(
         LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
                    grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
-                   find_unused_parameters=cfg.find_unused_parameters),
+                   find_unused_parameters=cfg.find_unused_parameters, check_ranks_every=cfg.check_ranks_every),
         model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=batches_from(loader),
         ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
         identity={"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),

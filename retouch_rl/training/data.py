@@ -51,12 +51,7 @@ def train_loader(data_cfg: Mapping[str, Any], dataset: DemoDataset, *, batch_siz
 
 def batches_from(loader: WindowLoader) -> Callable[[int], Iterator]:
     """``Trainer.make_batches``: the loader's batch ``k`` is a pure function of (seed, rank, k)."""
-
-    def make(start: int) -> Iterator:
-        loader.load_state_dict({**loader.state_dict(), "position": start})
-        return iter(loader)
-
-    return make
+    return loader.batches
 
 
 def heldout_batches(dataset: DemoDataset, batch_size: int, max_batches: int) -> list:

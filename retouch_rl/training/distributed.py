@@ -88,6 +88,17 @@ def any_across_ranks(flag: bool, ctx: DistContext) -> bool:
     return bool(t.item() > 0)
 
 
+def weights_spread(module: nn.Module, ctx: DistContext) -> float:
+    """Largest difference between ranks of any parameter (0.0 when DDP keeps them in sync)."""
+    if not ctx.distributed:
+        return 0.0
+    flat = torch.cat([p.detach().flatten().double() for p in module.parameters()])
+    hi, lo = flat.clone(), flat.clone()
+    dist.all_reduce(hi, op=dist.ReduceOp.MAX)
+    dist.all_reduce(lo, op=dist.ReduceOp.MIN)
+    return float((hi - lo).max().item())
+
+
 def barrier(ctx: DistContext) -> None:
     if ctx.distributed:
         dist.barrier()

@@ -40,6 +40,7 @@ class LoopConfig:
     grad_clip: float = 1.0
     precision: str = "auto"  # auto | bf16 | fp32
     find_unused_parameters: bool = False
+    check_ranks_every: int = 0  # DDP: verify every N steps that all ranks hold identical weights
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -214,6 +215,12 @@ class Trainer:
         self.logger.log(mean, step)
         return mean
 
+    def _check_ranks(self) -> None:
+        spread = D.weights_spread(self.model, self.ctx)
+        if spread != 0.0:
+            raise RuntimeError(f"DDP: ranks' weights differ by up to {spread:.3g} at step {self.step}")
+        self.logger.log({"ddp/weights_spread": spread}, self.step)
+
     def _run_eval(self) -> None:
         if self.evaluate is not None and self.ctx.is_main:
             with preserved_rng(), torch.no_grad():
@@ -233,6 +240,8 @@ class Trainer:
                     last = self._log(window, self.step)
                     window = []
                     bar.set_postfix(loss=f"{last['loss']:.4g}", refresh=False)
+                if cfg.check_ranks_every and self.step % cfg.check_ranks_every == 0:
+                    self._check_ranks()
                 if cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < cfg.total_steps:
                     self._run_eval()
                 if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:

@@ -1,0 +1,102 @@
+"""Stage 1: pretrain the Tactile-Patch Encoder with its patch heads on demonstration touch [SPEC 2].
+
+``retouch-rl pretrain_tpe data.dir=<dir> model=<preset> [pretrain_tpe_loss=single_head steps=N]``
+
+Each example is two history and two future frames of a sampled window; the loss is the balanced
+three-head objective (or the single-head ablation). The six diagnostics of SPEC 2 run on the
+held-out split every ``eval_every`` steps and at the end. Outputs in the run folder:
+``encoder.safetensors`` (heads dropped; pass it to ``retouch-rl train tpe_init=...``),
+``diagnostics.json``, ``loss_curves.png``, ``patch_reconstruction.png`` (Fig. 5), checkpoints, logs.
+"""
+from __future__ import annotations
+
+import json
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from retouch_rl.modules.configuration import PolicyConfig
+from retouch_rl.modules.tactile_encoder import TPEConfig
+from retouch_rl.objectives.tpe_pretraining import TPEPretrainConfig, TPEPretrainLoss
+from retouch_rl.schema import Keys
+from retouch_rl.training import distributed as D
+from retouch_rl.training.checkpoint import plain
+from retouch_rl.training.data import open_dataset, task_selection
+from retouch_rl.training.logging import RunLogger
+from retouch_rl.training.optim import build_optimizer
+from retouch_rl.training.plots import plot_loss_curves, plot_patch_reconstruction
+from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything
+from retouch_rl.training.tpe_frames import TPEFrameLoader
+from retouch_rl.training.trainer import LoopConfig, Trainer
+
+
+def make_loss(cfg: DictConfig, dataset) -> TPEPretrainLoss:
+    """Encoder widths from the policy preset (so stage 2 can load it) + the loss config group."""
+    tpe_preset = PolicyConfig.from_dict(cfg.model).tpe_preset
+    loss_cfg = TPEPretrainConfig(**OmegaConf.to_container(cfg.pretrain_tpe_loss, resolve=True))
+    loss = TPEPretrainLoss.build(TPEConfig.preset(tpe_preset), loss_cfg, layout=dataset.layout)
+    stats = dataset.stats
+    loss.encoder.set_normalization(stats.taxel_mean, stats.taxel_std.clamp_min(1e-6))
+    return loss
+
+
+def heldout_frames(dataset, cfg: DictConfig) -> torch.Tensor:
+    """Fixed held-out frames ``(M, 5, 120, 3)``: the first ``eval_batches`` in-order test batches."""
+    n = sum(dataset.episodes[i].length for i in dataset.split.test)
+    loader = TPEFrameLoader(dataset, "test", batch_size=max(1, min(cfg.batch_size, n)), seed=cfg.seed,
+                            history_frames=cfg.frames.history, future_frames=cfg.frames.future, mode="epoch")
+    batches = min(cfg.eval_batches, loader.sampler.batches_per_epoch)
+    return torch.cat([loader.get_batch(k)[Keys.TACTILE].flatten(0, 1) for k in range(batches)])
+
+
+def main(cfg: DictConfig) -> None:
+    TPEPretrainConfig(**OmegaConf.to_container(cfg.pretrain_tpe_loss, resolve=True))  # bad loss config fails first
+    ctx = D.init_distributed(cfg.device)
+    run_dir = resolve_run_dir(cfg, "pretrain_tpe")
+    resume_from = check_run_dir(run_dir, bool(cfg.resume))
+    dataset = open_dataset(cfg.data)
+    seed_everything(cfg.seed)
+    loss = make_loss(cfg, dataset).to(ctx.device)
+    optimizer, scheduler = build_optimizer({"tpe": list(loss.parameters())}, cfg.optim, cfg.steps)
+    loader = TPEFrameLoader(dataset, "train", batch_size=cfg.batch_size, seed=cfg.seed,
+                            history_frames=cfg.frames.history, future_frames=cfg.frames.future,
+                            task_weights=task_selection(dataset, cfg.tasks), rank=ctx.rank, world_size=ctx.world_size)
+    heldout = heldout_frames(dataset, cfg).to(ctx.device)
+    if ctx.is_main:
+        save_config(cfg, run_dir)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    logger = RunLogger(cfg.logger, run_dir, f"pretrain_tpe-{loss.cfg.heads}", enabled=ctx.is_main, config=resolved)
+    trainer = Trainer(
+        LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
+                   grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress),
+        model=loss, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=loader.batches, ctx=ctx,
+        run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
+        identity={"model_config": plain({"encoder": loss.encoder.cfg.__dict__, "loss": loss.cfg.__dict__}),
+                  "layout": dataset.layout.fingerprint(), "split_id": dataset.split_id},
+        evaluate=lambda step: {f"diag/{k}": v for k, v in loss.diagnostics(heldout).items()},
+        extra_state=lambda: {"config": plain(resolved)},
+    )
+    if resume_from is not None:
+        trainer.resume(resume_from)
+    try:
+        trainer.run()
+        if ctx.is_main:
+            finish(trainer, loss, heldout, dataset, run_dir)
+    finally:
+        logger.close()
+        D.shutdown(ctx)
+
+
+@torch.no_grad()
+def finish(trainer: Trainer, loss: TPEPretrainLoss, heldout: torch.Tensor, dataset, run_dir) -> None:
+    """Encoder export (heads dropped), final diagnostics, loss curves and the Fig. 5 panel."""
+    loss.export_encoder(run_dir / "encoder.safetensors")
+    diag = {k[5:]: v for k, v in trainer.logger.history.points.items() if k.startswith("diag/")}
+    final = {k: v[-1][1] for k, v in diag.items()}
+    (run_dir / "diagnostics.json").write_text(json.dumps({"step": trainer.step, "heads": loss.cfg.heads, **final}, indent=2))
+    plot_loss_curves(trainer.logger.history, run_dir / "loss_curves.png")
+    loss.eval()
+    pred, targets = loss.predict(heldout)
+    frame = int(targets.force.norm(dim=-1).sum((-1, -2)).argmax())  # the held-out frame with most contact
+    plot_patch_reconstruction(targets.force[frame].norm(dim=-1), pred.force[frame].norm(dim=-1),
+                              run_dir / "patch_reconstruction.png", dataset.layout.fingers, dataset.layout.patches)
