@@ -1,0 +1,110 @@
+"""Evaluation by the rubric and the offline refinement diagnostic, on real files at a tiny size."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from retouch_rl.collectors.evaluation import ScoreTable, resolve_settings, resolve_tasks
+from retouch_rl.collectors.policy_loading import load_policy
+from retouch_rl.modules.configuration import PolicyConfig
+from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.recipes import diagnose_refinement as diag
+from retouch_rl.training.checkpoint import save_checkpoint
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A synthetic demo dataset and a training checkpoint of the tiny policy normalized on it."""
+    from retouch_rl.data import write_synthetic_dataset
+
+    root = tmp_path_factory.mktemp("diag")
+    ds = write_synthetic_dataset(root / "demos", num_episodes=9, min_length=20, max_length=40, seed=0, test_fraction=0.3)
+    torch.manual_seed(0)
+    policy = ReTouchPolicy(PolicyConfig.preset("tiny"))
+    policy.set_normalization(ds.stats)
+    save_checkpoint(root / "run" / "checkpoints" / "last.pt",
+                    {"model": policy.state_dict(), "model_config": policy.cfg.to_dict()})
+    return root, ds, policy
+
+
+def test_contact_onset_is_the_first_frame_above_one_newton():
+    tactile = np.zeros((6, 5, 120, 3), dtype=np.float32)
+    tactile[4, 2, 7] = (0.0, 0.0, 1.01)
+    tactile[5, 0, 0] = (3.0, 0.0, 0.0)
+    assert diag.contact_onset(tactile) == 4
+    assert diag.contact_onset(np.zeros((3, 5, 120, 3))) is None
+
+
+def test_suffix_mse_is_in_joint_units_over_the_suffix_and_joint_groups():
+    truth = torch.zeros(1, 16, 18)
+    chunk = truth.clone()
+    chunk[:, :, :6] = 1.0  # arm off by 1 rad everywhere
+    chunk[:, :8, 6:] = 5.0  # hand wrong only before offset 8: not part of the suffix
+    mse = diag.suffix_mse(chunk, truth, torch.ones(1, 16, dtype=torch.bool), offset=8)
+    assert mse["arm"].item() == 1.0 and mse["hand"].item() == 0.0
+    assert mse["all"].item() == pytest.approx(6 / 18)
+
+
+def test_diagnostic_writes_the_table_json_and_plot(trained, tmp_path):
+    root, ds, _ = trained
+    cfg = OmegaConf.load("configs/diagnose_refinement.yaml")
+    cfg.checkpoint, cfg.dataset, cfg.out_dir, cfg.stride = str(root / "run"), str(root / "demos"), str(tmp_path), 4
+    diag.main(cfg)
+    results = json.loads((tmp_path / "refinement_diagnostic.json").read_text())
+    chunks = sum(len(range(0, ds.episodes[e].length, 4)) for e in ds.split.ids("test"))
+    for o in ("4", "8", "12"):
+        r = results[o]
+        assert r["pre_contact"]["count"] + r["in_contact"]["count"] == chunks
+        for phase in diag.PHASES:
+            if r[phase]["count"]:
+                assert -1.0 <= r[phase]["retouch"]["cos"] <= 1.0 and r[phase]["one_shot"]["mse_all"] >= 0.0
+    assert (tmp_path / "refinement_diagnostic.png").stat().st_size > 0
+    assert "| in_contact | 12 |" in (tmp_path / "refinement_diagnostic.md").read_text()
+
+
+def test_one_shot_keeps_the_offset_zero_latents_and_retouch_carries_the_prefix(trained):
+    _, ds, policy = trained
+    from retouch_rl.data import read_windows
+
+    td = read_windows(ds, list(ds.split.ids("test"))[:2], [0, 0])
+    with torch.no_grad():
+        out = diag.diagnose_batch(policy.eval(), td, torch.Generator().manual_seed(0), (4, 8))
+        again = diag.diagnose_batch(policy, td, torch.Generator().manual_seed(0), (4, 8))
+    for o in (4, 8):
+        for m in diag.METHODS:
+            for k, v in out[o][m].items():
+                assert torch.equal(v, again[o][m][k])  # seeded: same numbers
+    assert not torch.equal(out[8]["retouch"]["mse_all"], out[8]["one_shot"]["mse_all"])
+
+
+def test_diagnostic_refuses_a_deployable_export(trained, tmp_path):
+    _, _, policy = trained
+    export = policy.export_deployable(tmp_path / "policy.safetensors")
+    with pytest.raises(ValueError, match="HAE and projector"):
+        load_policy(export, training=True)
+    assert isinstance(load_policy(export), ReTouchPolicy)
+
+
+def test_unknown_task_or_setting_lists_the_valid_ones():
+    tasks = ("ButtonPress", "BottleGrasp")
+    with pytest.raises(ValueError, match="valid: all, ButtonPress, BottleGrasp"):
+        resolve_tasks("ButtonPres", tasks)
+    with pytest.raises(ValueError, match="valid: pull, standard"):
+        resolve_settings("unseen_heights", tasks, {"ButtonPress": ("standard",), "BottleGrasp": ("standard", "pull")})
+    plan = resolve_settings("standard,pull", tasks, {"ButtonPress": ("standard",), "BottleGrasp": ("standard", "pull")})
+    assert plan == {"standard": ["ButtonPress", "BottleGrasp"], "pull": ["BottleGrasp"]}
+
+
+def test_score_table_has_tasks_as_columns_percent_and_macro_average(tmp_path):
+    t = ScoreTable("ReTouch")
+    t.add("standard", "ButtonPress", [1.0, 0.0])
+    t.add("standard", "BottleGrasp", [1.0, 1.0])
+    t.add("pull", "BottleGrasp", [0.5, 0.5])
+    lines = t.markdown().splitlines()
+    assert lines[0] == "| policy | setting | ButtonPress | BottleGrasp | Avg |"
+    assert lines[2] == "| ReTouch | standard | 50.0 | 100.0 | 75.0 |"
+    assert lines[3] == "| ReTouch | pull | - | 50.0 | 50.0 |"
+    md, js = t.save(tmp_path)
+    assert json.loads(js.read_text())["macro"]["pull"] == 0.5 and md.read_text().startswith("| policy")
