@@ -1,0 +1,192 @@
+"""Configuration of the ReTouch policy: size presets and the ablation/baseline variants [SPEC 3, 9].
+
+One dataclass names every hyper-parameter of the policy. ``PolicyConfig.preset(name)`` gives the
+three sizes: ``tiny`` (tests), ``small`` (the CPU default: a heavy context and a light expert, so a
+cached refinement costs a fraction of a full pass) and ``paper`` (pi0's shapes: a 2048-wide, 18-layer
+Gemma-like context, a 1024-wide 18-layer expert with 8 heads, alignment at layer 12, TPE
+8 -> 256 -> 1024). Variants are switches of the same code, looked up in ``VARIANTS``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT, VIEWS
+
+NUM_SLOTS = (HORIZON // SEGMENT) * NUM_FINGERS  # 20 future-tactile / foresight-query tokens
+NUM_OBSERVED = 2 * NUM_FINGERS  # 10 observed tactile tokens: 5 pooled history + 5 current
+
+
+@dataclass(frozen=True)
+class VariantSwitches:
+    """What a variant changes. Every variant runs the same modules with these switches.
+
+    Attributes:
+        tactile: how touch enters the expert: ``"tpe"`` (10 Tactile-Patch Encoder tokens), ``"flat"``
+            (the same 10 tokens from an MLP on flattened raw taxels), ``"history_token"`` (one token
+            from an MLP on the whole 10-frame window), ``"state"`` (the current frame flattened
+            into the state token) or ``"none"``.
+        foresight: the 20 foresight queries (FAE) / future-tactile tokens (HAE), the HAE and the
+            alignment loss.
+        update: the random-offset refinement loss ``L_update``.
+        refine_latents: refinement rewrites the latents (False: the offset-0 latents stay fixed).
+        aux_force_queries: Tactile-VLA's auxiliary force-query tokens (never seen by actions).
+    """
+
+    tactile: str = "tpe"
+    foresight: bool = True
+    update: bool = True
+    refine_latents: bool = True
+    aux_force_queries: int = 0
+    description: str = ""
+
+
+VARIANTS: dict[str, VariantSwitches] = {
+    "full": VariantSwitches(description="ReTouch: TPE, foresight queries + HAE alignment, refinement"),
+    "no_tpe": VariantSwitches(tactile="flat", description="w/o Tactile-Patch Encoder: flattened taxels -> MLP"),
+    "no_future_tactile": VariantSwitches(
+        foresight=False, description="w/o future tactile prediction: no queries, no alignment, updates kept"
+    ),
+    "fixed_latents": VariantSwitches(
+        refine_latents=False, description="w/o tactile-prediction refinement: offset-0 latents kept"
+    ),
+    "pi0": VariantSwitches(tactile="none", foresight=False, update=False, description="pi0: no touch"),
+    "pi0_tactile": VariantSwitches(
+        tactile="state", foresight=False, update=False, description="pi0 + tactile: current frame in the state"
+    ),
+    "tactile_vla": VariantSwitches(
+        tactile="history_token",
+        foresight=False,
+        update=False,
+        aux_force_queries=HORIZON,
+        description="Tactile-VLA: 10-frame history -> one prefix token, 16 auxiliary force queries",
+    ),
+}
+
+
+@dataclass
+class PolicyConfig:
+    """Every hyper-parameter of the ReTouch policy. Defaults are the ``small`` preset."""
+
+    preset: str = "small"
+    variant: str = "full"
+    # Vision: one patch embedding shared by the views, plus a per-view embedding.
+    views: tuple[str, ...] = VIEWS
+    image_size: int = 96  # square input; other sizes are aspect-padded and resized to it
+    patch_size: int = 8
+    # Language: instruction bytes (no tokenizer to download), grouped into byte patches; + task id.
+    max_text_bytes: int = 64
+    text_patch: int = 4
+    num_tasks: int = 7
+    # Context backbone (the VLM's place): per-layer K/V are cached once per chunk.
+    num_layers: int = 4  # shared by the backbone and both experts (layer-wise joint attention)
+    ctx_dim: int = 384
+    ctx_heads: int = 12
+    ctx_mlp: int = 1536
+    head_dim: int = 32  # shared by backbone and experts, so the experts can read the cache
+    kv_heads: int = 2  # grouped-query attention; the cache holds kv_heads heads per layer
+    # Action experts (HAE and FAE share this architecture).
+    expert_dim: int = 128
+    expert_heads: int = 4
+    expert_mlp: int = 256
+    # Touch.
+    tpe_preset: str = "small"
+    theta_c: float = 1.0  # contact threshold in policy training [SPEC 2]
+    flat_hidden: int = 128  # hidden width of the flattened-taxel MLPs of the baselines
+    # Alignment and losses [SPEC 3-5].
+    align_layer: int = 3  # 1-based: latents are the residual stream after this many expert layers
+    projector_dim: int = 128
+    lambda_align: float = 0.1
+    aux_force_weight: float = 0.2  # Tactile-VLA's force-query MSE weight
+    # Flow matching [SPEC 4].
+    flow_steps: int = 10
+    time_beta: tuple[float, float] = (1.5, 1.0)
+    time_min: float = 0.001
+    time_embed_dim: int = 64
+    norm_eps: float = 1e-6
+
+    def __post_init__(self) -> None:
+        self.views = tuple(self.views)
+        self.time_beta = tuple(self.time_beta)
+        self.validate()
+
+    @property
+    def switches(self) -> VariantSwitches:
+        return VARIANTS[self.variant]
+
+    @property
+    def num_slots(self) -> int:
+        """Foresight-query / future-tactile tokens (20), 0 for variants without them."""
+        return NUM_SLOTS if self.switches.foresight else 0
+
+    @property
+    def tokens_per_view(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def text_tokens(self) -> int:
+        return self.max_text_bytes // self.text_patch
+
+    @property
+    def context_len(self) -> int:
+        """Context tokens: image patches of every view, text byte-patches, one task token."""
+        return len(self.views) * self.tokens_per_view + self.text_tokens + 1
+
+    def validate(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {self.variant!r}")
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size: expected a multiple of patch_size={self.patch_size}, got {self.image_size}")
+        if self.max_text_bytes % self.text_patch:
+            raise ValueError(f"max_text_bytes: expected a multiple of text_patch={self.text_patch}")
+        if self.ctx_heads % self.kv_heads or self.expert_heads % self.kv_heads:
+            raise ValueError(
+                f"kv_heads: must divide ctx_heads={self.ctx_heads} and expert_heads={self.expert_heads}, "
+                f"got {self.kv_heads}"
+            )
+        if not 1 <= self.align_layer <= self.num_layers:
+            raise ValueError(f"align_layer: expected 1..{self.num_layers}, got {self.align_layer}")
+        if self.flow_steps < 1:
+            raise ValueError(f"flow_steps: expected >= 1, got {self.flow_steps}")
+
+    # --- presets and Hydra -------------------------------------------------------------------
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> "PolicyConfig":
+        """The named size preset (``tiny``, ``small``, ``paper``) with optional field overrides."""
+        if name not in PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
+        return dataclasses.replace(PRESETS[name], **overrides)
+
+    @classmethod
+    def from_dict(cls, model: Mapping[str, Any], variant: Mapping[str, Any] | str | None = None) -> "PolicyConfig":
+        """Build from a Hydra ``model`` group node (all fields) and a ``variant`` node (``name``)."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(model).items()}
+        unknown = set(values) - fields
+        if unknown:
+            raise ValueError(f"model: unknown PolicyConfig fields {sorted(unknown)}")
+        if variant is not None:
+            values["variant"] = variant if isinstance(variant, str) else variant["name"]
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (tuples as lists); ``PolicyConfig(**d)`` round-trips it."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+
+PRESETS: dict[str, PolicyConfig] = {
+    "tiny": PolicyConfig(
+        preset="tiny", image_size=32, patch_size=16, max_text_bytes=32, text_patch=4,
+        num_layers=2, ctx_dim=64, ctx_heads=4, ctx_mlp=128, head_dim=16, kv_heads=2,
+        expert_dim=32, expert_heads=2, expert_mlp=64, tpe_preset="tiny", flat_hidden=32,
+        align_layer=1, projector_dim=32, time_embed_dim=16,
+    ),
+    "small": PolicyConfig(),
+    "paper": PolicyConfig(
+        preset="paper", image_size=224, patch_size=14, max_text_bytes=192, text_patch=4,
+        num_layers=18, ctx_dim=2048, ctx_heads=8, ctx_mlp=16384, head_dim=256, kv_heads=1,
+        expert_dim=1024, expert_heads=8, expert_mlp=4096, tpe_preset="paper", flat_hidden=1024,
+        align_layer=12, projector_dim=1024, time_embed_dim=1024,
+    ),
+}

@@ -1,0 +1,286 @@
+"""The ReTouch policy: context backbone -> action experts -> refinement operator [SPEC 3-5].
+
+``ReTouchPolicy`` holds the backbone, the deployed FAE and, for training only, the HAE and the
+alignment projector. Inference is two calls, carried through the TensorDict under ``Keys.POLICY``:
+
+- ``full_pass(td)``: backbone (once per chunk, cached as ``Keys.CONTEXT``) + FAE at offset 0;
+- ``refine(td, offset)``: FAE only, with the newest tactile window and the carried latents.
+
+Normalization: actions and proprio are normalized with dataset statistics held as buffers;
+``Keys.CHUNK`` is always denormalized (absolute joint commands, rad). ``Keys.CHUNK_STATE`` is the raw
+proprio at the chunk start. The training losses live in ``objectives/policy_loss.py``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from safetensors.torch import load_file, save_file
+from tensordict import TensorDict
+from torch import nn
+
+from retouch_rl.layout import TactileLayout, builtin_layout
+from retouch_rl.modules.action_expert import ActionExpert
+from retouch_rl.modules.configuration import PolicyConfig
+from retouch_rl.modules.context_backbone import ContextBackbone, ScratchContextBackbone, instruction_strings
+from retouch_rl.modules.flow_matching import sample_noise
+from retouch_rl.modules.refinement import RefinementOperator, offsets_tensor, refine_chunk
+from retouch_rl.schema import FORCE_AXES, HISTORY, HORIZON, STATE_DIM, TACTILE_FRAME, Keys, check_tensor
+
+STD_FLOOR = 1e-4  # joints that never move in the demos keep a finite scale
+
+
+def _stat(stats: Any, name: str, part: str) -> torch.Tensor | None:
+    """``stats.name_part``, ``stats["name_part"]`` or ``stats[name][part]``; None when absent."""
+    flat = f"{name}_{part}"
+    for get in (lambda: stats[flat], lambda: getattr(stats, flat), lambda: stats[name][part], lambda: getattr(stats, name)[part]):
+        try:
+            value = get()
+        except (KeyError, AttributeError, TypeError, IndexError):
+            continue
+        return torch.as_tensor(value, dtype=torch.float32)
+    return None
+
+
+class ReTouchPolicy(nn.Module):
+    """The ReTouch policy (any variant of ``PolicyConfig.variant``).
+
+    ``deploy=True`` builds only what deployment needs (backbone + FAE), as ``load_deployable`` does.
+    ``backbone`` may be any object following ``ContextBackbone`` (e.g. a pretrained pi0 adapter).
+    """
+
+    def __init__(
+        self,
+        cfg: PolicyConfig | None = None,
+        layout: TactileLayout | None = None,
+        deploy: bool = False,
+        backbone: ContextBackbone | None = None,
+    ) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg if cfg is not None else PolicyConfig.preset("small")
+        self.layout = layout if layout is not None else builtin_layout()
+        self.backbone = backbone if backbone is not None else ScratchContextBackbone(cfg)
+        self._check_backbone()
+        self.fae = ActionExpert(cfg, self.layout, foresight_queries=True)
+        self.hae = self.projector = None
+        if not deploy and cfg.switches.foresight:
+            self.hae = ActionExpert(cfg, self.layout, foresight_queries=False)
+            d, p = cfg.expert_dim, cfg.projector_dim
+            self.projector = nn.Sequential(nn.Linear(d, p), nn.SiLU(), nn.Linear(p, d))
+        for name in ("action", "proprio"):
+            self.register_buffer(f"{name}_mean", torch.zeros(STATE_DIM))
+            self.register_buffer(f"{name}_std", torch.ones(STATE_DIM))
+
+    def _check_backbone(self) -> None:
+        b, c = self.backbone, self.cfg
+        got = (b.num_layers, b.kv_heads, b.head_dim)
+        if got != (c.num_layers, c.kv_heads, c.head_dim):
+            raise ValueError(
+                f"backbone: expected (num_layers, kv_heads, head_dim) = {(c.num_layers, c.kv_heads, c.head_dim)} "
+                f"to match the experts, got {got}"
+            )
+
+    @property
+    def uses_tactile(self) -> bool:
+        return self.cfg.switches.tactile != "none"
+
+    # --- normalization ----------------------------------------------------------------------------
+    def set_normalization(self, stats: Mapping[str, Any] | Any) -> None:
+        """Load dataset statistics: ``action_*``/``proprio_*`` ``(18,)`` and ``taxel_*`` ``(3,)`` mean/std.
+
+        Accepts a mapping or object with ``action_mean`` ... fields, or nested ``{"action": {"mean": ..}}``.
+        """
+        for name in ("action", "proprio"):
+            mean, std = _stat(stats, name, "mean"), _stat(stats, name, "std")
+            if mean is None or std is None:
+                raise ValueError(f"stats: missing {name}_mean/{name}_std, expected shape ({STATE_DIM},)")
+            check_tensor(f"{name}_mean", mean, (STATE_DIM,), batch_dims=0)
+            check_tensor(f"{name}_std", std, (STATE_DIM,), batch_dims=0)
+            if (std < 0).any():
+                raise ValueError(f"{name}_std: expected values >= 0, got {std.tolist()}")
+            getattr(self, f"{name}_mean").copy_(mean)
+            getattr(self, f"{name}_std").copy_(std.clamp_min(STD_FLOOR))
+        mean, std = _stat(stats, "taxel", "mean"), _stat(stats, "taxel", "std")
+        if mean is not None and std is not None:
+            for enc in self.tactile_encoders():
+                enc.set_normalization(mean, std.clamp_min(STD_FLOOR))
+
+    def tactile_encoders(self) -> list[nn.Module]:
+        """Each expert's own tactile encoder (for freezing, pretrained loading, statistics)."""
+        return [e.tactile for e in (self.fae, self.hae) if e is not None and e.tactile is not None]
+
+    def load_pretrained_tpe(self, path: str | Path) -> None:
+        """Initialize both experts' TPE copies from stage-1 weights (``TactilePatchEncoder.save``)."""
+        for enc in self.tactile_encoders():
+            if not hasattr(enc, "load_pretrained") or self.cfg.switches.tactile != "tpe":
+                raise ValueError(f"variant {self.cfg.variant!r}: has no Tactile-Patch Encoder to load")
+            enc.load_pretrained(path)
+
+    def normalize_state(self, proprio: torch.Tensor) -> torch.Tensor:
+        return (proprio - self.proprio_mean) / self.proprio_std
+
+    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return (actions - self.action_mean) / self.action_std
+
+    def denormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        return actions * self.action_std + self.action_mean
+
+    # --- inputs -----------------------------------------------------------------------------------
+    def encode_context(self, td: TensorDict) -> TensorDict:
+        """Backbone pass: the per-layer K/V cache of ``td``'s images and instruction/task id."""
+        images = {}
+        for view in self.cfg.views:
+            if (Keys.IMAGES, view) not in td.keys(True):
+                raise ValueError(f"images: missing ({Keys.IMAGES!r}, {view!r}), expected (B, H, W, 3) uint8")
+            images[view] = td.get((Keys.IMAGES, view))
+        batch = td.batch_size[0]
+        texts = instruction_strings(td.get(Keys.INSTRUCTION, None), batch)
+        task_id = td.get(Keys.TASK_ID, None)
+        if texts is None and task_id is None:
+            raise ValueError(f"td: needs {Keys.INSTRUCTION!r} (B strings) or {Keys.TASK_ID!r} (B,)")
+        return self.backbone.encode(images, texts, task_id)
+
+    def _proprio(self, td: TensorDict, key=Keys.PROPRIO) -> torch.Tensor:
+        return check_tensor(str(key), td.get(key), (STATE_DIM,), batch_dims=1)
+
+    def _window(self, td: TensorDict, key=Keys.TACTILE_WINDOW) -> torch.Tensor | None:
+        if not self.uses_tactile:
+            return None
+        if key not in td.keys(True):
+            raise ValueError(f"{key}: missing, expected (B, {HISTORY}, {', '.join(map(str, TACTILE_FRAME))})")
+        return check_tensor(str(key), td.get(key), (HISTORY, *TACTILE_FRAME), batch_dims=1)
+
+    # --- inference --------------------------------------------------------------------------------
+    def full_pass(self, td: TensorDict, generator: torch.Generator | None = None) -> TensorDict:
+        """Backbone + FAE at offset 0. Writes CONTEXT, CHUNK_STATE, NOISE, LATENTS, CHUNK (see schema).
+
+        ``Keys.NOISE`` ``(B, 16, 18)`` is used when present; otherwise drawn (seeded by ``generator``).
+        """
+        return _batched(td, lambda t: self._full_pass(t, generator))
+
+    def _full_pass(self, td: TensorDict, generator) -> TensorDict:
+        batch = td.batch_size[0]
+        proprio = self._proprio(td)
+        context = self.encode_context(td)
+        noise = td.get(Keys.NOISE, None)
+        if noise is None:
+            noise = sample_noise((batch, HORIZON, STATE_DIM), generator).to(proprio.device)
+        check_tensor(str(Keys.NOISE), noise, (HORIZON, STATE_DIM), batch_dims=1)
+        offset = offsets_tensor(0, batch)
+        latents, chunk = refine_chunk(
+            self.fae, context, self.normalize_state(proprio), self._window(td), None, offset, noise, self.cfg.flow_steps
+        )
+        td.set(Keys.CONTEXT, context)
+        td.set(Keys.CHUNK_STATE, proprio)
+        td.set(Keys.NOISE, noise)
+        td.set(Keys.LATENTS, latents)
+        td.set(Keys.CHUNK, self.denormalize_actions(chunk))
+        return td
+
+    def refine(self, td: TensorDict, offset: int | torch.Tensor, update_latents: bool = True) -> TensorDict:
+        """FAE only, at ``offset`` (int or ``(B,)``), with the newest ``Keys.TACTILE_WINDOW``.
+
+        Writes the regenerated CHUNK (aligned with the chunk start) and, unless the latents are
+        fixed (``update_latents=False`` or the ``fixed_latents`` variant), the refined LATENTS.
+        """
+        update = update_latents and self.cfg.switches.refine_latents
+        return _batched(td, lambda t: self._refine(t, offset, update))
+
+    def _refine(self, td: TensorDict, offset, update: bool) -> TensorDict:
+        batch = td.batch_size[0]
+        for key in (Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS):
+            if key not in td.keys(True):
+                raise ValueError(f"{key}: missing; call full_pass first (refine reads the carried policy state)")
+        state = self.normalize_state(self._proprio(td, Keys.CHUNK_STATE))
+        latents, chunk = refine_chunk(
+            self.fae, td.get(Keys.CONTEXT), state, self._window(td), td.get(Keys.LATENTS),
+            offsets_tensor(offset, batch), td.get(Keys.NOISE), self.cfg.flow_steps, update,
+        )
+        td.set(Keys.LATENTS, latents)
+        td.set(Keys.CHUNK, self.denormalize_actions(chunk))
+        return td
+
+    def refinement_operator(self) -> RefinementOperator:
+        """The FAE-only refinement as a TensorDict module (normalized units)."""
+        return RefinementOperator(self.fae, self.cfg.flow_steps)
+
+    # --- carried state for a TorchRL collector -----------------------------------------------------
+    def state_spec(self, batch_size: tuple[int, ...] = ()):
+        """``Composite`` of everything ``refine`` reads under ``Keys.POLICY``, fixed shapes per preset."""
+        from torchrl.data import Composite, Unbounded
+
+        c, bs = self.cfg, torch.Size(batch_size)
+        kv = (c.num_layers, c.kv_heads, self.backbone.context_len, c.head_dim)
+        context = Composite(
+            k=Unbounded(shape=(*bs, *kv)),
+            v=Unbounded(shape=(*bs, *kv)),
+            valid=Unbounded(shape=(*bs, self.backbone.context_len), dtype=torch.bool),
+            shape=bs,
+        )
+        policy = Composite(
+            context=context,
+            chunk_state=Unbounded(shape=(*bs, STATE_DIM)),
+            noise=Unbounded(shape=(*bs, HORIZON, STATE_DIM)),
+            latents=Unbounded(shape=(*bs, c.num_slots, c.expert_dim)),
+            chunk=Unbounded(shape=(*bs, HORIZON, STATE_DIM)),
+            shape=bs,
+        )
+        return Composite({Keys.POLICY: policy}, shape=bs)
+
+    def make_tensordict_primer(self, batch_size: tuple[int, ...] = ()):
+        """A ``TensorDictPrimer`` holding ``state_spec`` (zeros at reset)."""
+        from torchrl.envs import TensorDictPrimer
+
+        return TensorDictPrimer(self.state_spec(batch_size), reset_key="_reset", expand_specs=None)
+
+    # --- deployable export -------------------------------------------------------------------------
+    def export_deployable(self, path: str | Path) -> Path:
+        """Write backbone + FAE + statistics (no HAE, no projector) to ``path/`` as
+        ``model.safetensors`` + ``config.json``, atomically. Load with ``ReTouchPolicy.load_deployable``."""
+        if not isinstance(self.backbone, ScratchContextBackbone):
+            raise ValueError("export_deployable: only the built-in backbone is exported; save an adapter's weights itself")
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        keep = ("backbone.", "fae.", "action_", "proprio_")
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if k.startswith(keep)}
+        meta = {"config": self.cfg.to_dict(), "layout": self.layout.name, "layout_fingerprint": self.layout.fingerprint()}
+        _atomic(path / "model.safetensors", lambda tmp: save_file(tensors, tmp))
+        _atomic(path / "config.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2, sort_keys=True)))
+        return path
+
+    @classmethod
+    def load_deployable(cls, path: str | Path, layout: TactileLayout | None = None) -> "ReTouchPolicy":
+        """Rebuild the deploy-only policy written by ``export_deployable`` (no pickle is loaded)."""
+        path = Path(path)
+        meta = json.loads((path / "config.json").read_text())
+        layout = layout if layout is not None else builtin_layout()
+        if meta["layout_fingerprint"] != layout.fingerprint():
+            raise ValueError(f"{path}: layout {meta['layout']!r} does not match the given layout {layout.name!r}")
+        policy = cls(PolicyConfig(**meta["config"]), layout, deploy=True)
+        policy.load_state_dict(load_file(str(path / "model.safetensors")), strict=True)
+        return policy.eval()
+
+
+def _batched(td: TensorDict, fn) -> TensorDict:
+    """Run ``fn`` on a ``(B,)`` TensorDict; an unbatched one is given a batch of 1 and back."""
+    if td.batch_dims == 1:
+        return fn(td)
+    if td.batch_dims == 0:
+        out = fn(td.unsqueeze(0))
+        return td.update(out.squeeze(0))
+    raise ValueError(f"td: expected batch_size () or (B,), got {tuple(td.batch_size)}")
+
+
+def _atomic(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)

@@ -1,0 +1,103 @@
+"""The refinement operator: FAE-only re-prediction of latents and chunk inside one chunk [SPEC 5].
+
+At offset ``o`` the queries are ``Q~ = M * sg(Z_prev) + (1 - M) * Q_fore`` (``build_queries``), where
+``M`` keeps the latent prefix of the elapsed segments: ``o // 4 * 5`` tokens (offset 4: 5, 8: 10,
+12: 15; offset 0: none). The FAE then re-predicts the latents from the newest tactile window and
+regenerates the whole chunk, aligned with the chunk start.
+
+Because the directional mask keeps every prefix token (state, observed tactile, queries) blind to the
+action tokens, the latents depend on neither the noise nor the flow time. ``refine_chunk`` therefore
+runs the prefix once, caches its per-layer keys/values next to the context's, and runs the Euler
+steps over the 16 action tokens only.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+
+from retouch_rl.modules.action_expert import ActionExpert
+from retouch_rl.modules.flow_matching import euler_sample
+from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT, Keys
+
+
+def offsets_tensor(offset: int | torch.Tensor, batch: int) -> torch.Tensor:
+    """An int or ``(B,)`` offset -> ``(B,)`` long, checked to lie in ``[0, 16)``."""
+    o = torch.as_tensor(offset, dtype=torch.long)
+    o = o.expand(batch) if o.ndim == 0 else o
+    if o.shape != (batch,):
+        raise ValueError(f"offset: expected an int or shape ({batch},), got {tuple(o.shape)}")
+    if (o < 0).any() or (o >= HORIZON).any():
+        raise ValueError(f"offset: expected values in [0, {HORIZON}), got {o.tolist()}")
+    return o
+
+
+def carried_prefix_length(offset: torch.Tensor) -> torch.Tensor:
+    """Latent tokens carried at each offset: one segment (5 finger tokens) per 4 elapsed steps."""
+    return offset // SEGMENT * NUM_FINGERS
+
+
+def build_queries(queries: torch.Tensor, latents: torch.Tensor | None, offset: torch.Tensor) -> torch.Tensor:
+    """``Q~ = M * sg(Z_prev) + (1 - M) * Q_fore``: ``(S, D), (B, S, D) | None, (B,) -> (B, S, D)``."""
+    batch = offset.shape[0]
+    q = queries.expand(batch, -1, -1)
+    if latents is None:
+        return q
+    m = (torch.arange(q.shape[1], device=q.device) < carried_prefix_length(offset).to(q.device)[:, None])
+    return torch.where(m[..., None], latents.detach(), q)
+
+
+def refine_chunk(
+    fae: ActionExpert,
+    context: TensorDict,
+    state: torch.Tensor,
+    window: torch.Tensor | None,
+    latents: torch.Tensor | None,
+    offset: torch.Tensor,
+    noise: torch.Tensor,
+    steps: int,
+    update_latents: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One FAE call: -> refined latents ``(B, S, D)`` and the normalized chunk ``(B, 16, 18)``.
+
+    ``state`` is the normalized chunk-start state ``(B, 18)``; ``noise`` the chunk's ``(B, 16, 18)``.
+    ``update_latents=False`` keeps ``latents`` fixed (all slots carry them) and only regenerates the
+    actions: the one-shot diagnostic and the ``fixed_latents`` ablation.
+    """
+    if fae.num_slots == 0:
+        slots = None
+    elif update_latents or latents is None:
+        slots = build_queries(fae.queries, latents, offset)
+    else:
+        slots = latents.detach()
+    prefix = fae.prefix_tokens(state, window, slots)
+    new_latents, cache = fae.encode_prefix(context, prefix)
+    valid = context["valid"]
+    chunk = euler_sample(lambda x, t: fae.cached_velocity(cache, valid, x, t), noise, steps)
+    if not update_latents and latents is not None:
+        new_latents = latents
+    return new_latents, chunk
+
+
+class RefinementOperator(TensorDictModuleBase):
+    """``refine_chunk`` with TensorDict keys, in normalized units (the policy adds (de)normalization).
+
+    Reads ``Keys.CONTEXT``, ``Keys.CHUNK_STATE`` (normalized), ``Keys.TACTILE_WINDOW``, ``Keys.LATENTS``,
+    ``Keys.NOISE``; writes ``Keys.LATENTS`` and ``Keys.CHUNK`` (normalized).
+    """
+
+    def __init__(self, fae: ActionExpert, steps: int) -> None:
+        super().__init__()
+        self.in_keys = [Keys.CONTEXT, Keys.CHUNK_STATE, Keys.TACTILE_WINDOW, Keys.LATENTS, Keys.NOISE]
+        self.out_keys = [Keys.LATENTS, Keys.CHUNK]
+        self.fae, self.steps = fae, steps
+
+    def forward(self, td: TensorDict, offset: int | torch.Tensor = 0, update_latents: bool = True) -> TensorDict:
+        batch = td.batch_size[0]
+        latents, chunk = refine_chunk(
+            self.fae, td.get(Keys.CONTEXT), td.get(Keys.CHUNK_STATE), td.get(Keys.TACTILE_WINDOW, None),
+            td.get(Keys.LATENTS), offsets_tensor(offset, batch), td.get(Keys.NOISE), self.steps, update_latents,
+        )
+        td.set(Keys.LATENTS, latents)
+        td.set(Keys.CHUNK, chunk)
+        return td

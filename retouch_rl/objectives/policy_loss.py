@@ -1,0 +1,136 @@
+"""The ReTouch policy objective as a TorchRL ``LossModule`` [SPEC 4-5; paper eq. L_policy].
+
+    L_policy = L_act^hid + L_act^fore + lambda_align * L_align + L_update
+
+- ``loss_act_hid`` / ``loss_act_fore``: flow matching of the HAE / FAE on the same ``(x_t, t)``;
+- ``loss_align``: ``lambda_align`` x mean cosine distance between ``g(Z_fore)`` (SiLU projector) and
+  the stop-gradient HAE states at the 20 future-tactile positions, at ``align_layer``;
+- ``loss_update``: a random offset ``o`` in {4, 8, 12} per sample, the tactile window ``T_{t+o}``,
+  the latent prefix carried from the offset-0 FAE pass (stop-gradient), flow matching on the
+  regenerated chunk's suffix ``[o:16]`` plus ``lambda_align`` x alignment of the re-predicted
+  (not carried) latents; the chunk's ``(eps, t)`` is reused, as inference reuses the chunk's noise.
+- ``loss_aux_force`` (``tactile_vla`` only): 0.2 x MSE of the auxiliary force queries.
+
+Every ``loss_*`` entry is already weighted: the total loss is their sum. ``align_cosine`` is a
+detached diagnostic. ``Keys.ACTION_MASK`` removes padded steps from every action term.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torchrl.objectives import LossModule
+
+from retouch_rl.modules.baselines import force_targets
+from retouch_rl.modules.flow_matching import flow_matching_loss, interpolate, sample_noise, sample_time, velocity_target
+from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.modules.refinement import build_queries, carried_prefix_length
+from retouch_rl.schema import HORIZON, REFINE_OFFSETS, STATE_DIM, TACTILE_FRAME, Keys, check_tensor
+
+
+def cosine_distance(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean ``1 - cos`` over tokens: ``(B, S, D), (B, S, D), (B, S) bool | None -> ()``."""
+    d = 1.0 - F.cosine_similarity(pred, target, dim=-1)
+    if mask is None:
+        return d.mean()
+    m = mask.to(d.dtype)
+    return (d * m).sum() / m.sum().clamp_min(1.0)
+
+
+class ReTouchLoss(LossModule):
+    """Training objective of a ``ReTouchPolicy`` (any variant); ``forward(batch) -> TensorDict`` of losses.
+
+    The batch holds the data pipeline's keys: images, instruction/task id, ``proprio`` ``(B, 18)``,
+    ``tactile_window`` ``(B, 10, 5, 120, 3)``, ``action_chunk`` ``(B, 16, 18)``, ``action_mask``
+    ``(B, 16)``, ``future_tactile`` ``(B, 16, 5, 120, 3)``, ``offset_tactile_windows``
+    ``(B, 3, 10, 5, 120, 3)``. ``seed`` fixes the noise, flow times and offsets drawn.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        action_chunk = Keys.ACTION_CHUNK
+        action_mask = Keys.ACTION_MASK
+        proprio = Keys.PROPRIO
+        tactile_window = Keys.TACTILE_WINDOW
+        future_tactile = Keys.FUTURE_TACTILE
+        offset_tactile_windows = Keys.OFFSET_TACTILE_WINDOWS
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, policy: ReTouchPolicy, seed: int = 0) -> None:
+        super().__init__()
+        if policy.cfg.switches.foresight and policy.hae is None:
+            raise ValueError("policy: built with deploy=True (no HAE); the training loss needs the full model")
+        self.policy = policy
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    def _get(self, td: TensorDict, name: str, shape) -> torch.Tensor:
+        key = getattr(self.tensor_keys, name)
+        if key not in td.keys(True):
+            raise ValueError(f"{key}: missing from the training batch, expected (B, {', '.join(map(str, shape))})")
+        return check_tensor(str(key), td.get(key), shape, batch_dims=1)
+
+    def forward(self, td: TensorDict) -> TensorDict:
+        p, cfg, sw = self.policy, self.policy.cfg, self.policy.cfg.switches
+        batch, dev = td.batch_size[0], p.action_mean.device
+        actions = p.normalize_actions(self._get(td, "action_chunk", (HORIZON, STATE_DIM)))
+        mask = self._get(td, "action_mask", (HORIZON,)).bool()
+        state = p.normalize_state(self._get(td, "proprio", (STATE_DIM,)))
+        window = self._get(td, "tactile_window", (10, *TACTILE_FRAME)) if p.uses_tactile else None
+        context = p.encode_context(td)
+
+        noise = sample_noise(actions.shape, self.generator).to(dev)
+        t = sample_time(batch, cfg.time_beta, cfg.time_min, self.generator).to(dev)
+        x_t, target = interpolate(actions, noise, t), velocity_target(actions, noise)
+        zero = actions.new_zeros(())
+        out = {}
+
+        queries = p.fae.queries.expand(batch, -1, -1) if p.fae.num_slots else None
+        fore = p.fae(context, state, window, queries, x_t, t, with_aux=sw.aux_force_queries > 0)
+        out["loss_act_fore"] = flow_matching_loss(fore.velocity, target, mask)
+
+        hind_latents = None
+        if sw.foresight:
+            future = self._get(td, "future_tactile", (HORIZON, *TACTILE_FRAME))
+            hind = p.hae(context, state, window, p.hae.tactile.future_tokens(future), x_t, t)
+            hind_latents = hind.latents.detach()  # sg(Z^hid): alignment never trains the HAE
+            out["loss_act_hid"] = flow_matching_loss(hind.velocity, target, mask)
+            align = cosine_distance(p.projector(fore.latents), hind_latents)
+            out["loss_align"] = cfg.lambda_align * align
+            out["align_cosine"] = (1.0 - align).detach()
+        else:
+            out["loss_act_hid"] = out["loss_align"] = zero
+
+        out["loss_update"] = self._update_loss(td, context, state, fore.latents, hind_latents, x_t, t, target, mask) if sw.update else zero
+        if sw.aux_force_queries:
+            future = self._get(td, "future_tactile", (HORIZON, *TACTILE_FRAME))
+            err = (fore.aux - force_targets(future, p.fae.tactile)).pow(2).mean(-1)
+            out["loss_aux_force"] = cfg.aux_force_weight * (err * mask).sum() / mask.sum().clamp_min(1)
+        return TensorDict(out, batch_size=[])
+
+    def _update_loss(self, td, context, state, latents0, hind_latents, x_t, t, target, mask) -> torch.Tensor:
+        """``L_update``: re-predict at a random offset from the carried (stop-gradient) offset-0 latents."""
+        p, cfg = self.policy, self.policy.cfg
+        batch = state.shape[0]
+        pick = torch.randint(0, len(REFINE_OFFSETS), (batch,), generator=self.generator).to(state.device)
+        offset = torch.as_tensor(REFINE_OFFSETS, device=state.device)[pick]
+        window = None
+        if p.uses_tactile:
+            windows = self._get(td, "offset_tactile_windows", (len(REFINE_OFFSETS), 10, *TACTILE_FRAME))
+            window = windows[torch.arange(batch, device=state.device), pick]  # T_{t+o}
+        slots = None
+        if p.fae.num_slots:
+            carried = latents0.detach()
+            slots = build_queries(p.fae.queries, carried, offset) if cfg.switches.refine_latents else carried
+        upd = p.fae(context, state, window, slots, x_t, t)
+        suffix = torch.arange(HORIZON, device=state.device)[None] >= offset[:, None]
+        loss = flow_matching_loss(upd.velocity, target, mask & suffix)
+        if hind_latents is not None and cfg.switches.refine_latents:
+            fresh = torch.arange(p.fae.num_slots, device=state.device)[None] >= carried_prefix_length(offset)[:, None]
+            loss = loss + cfg.lambda_align * cosine_distance(p.projector(upd.latents), hind_latents, fresh)
+        return loss
