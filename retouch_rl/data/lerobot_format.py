@@ -1,0 +1,332 @@
+"""Export to and import from the LeRobot dataset layout, v3.0, with pyarrow only (no ``lerobot``).
+
+Layout written (and read)::
+
+    meta/info.json                              codebase_version "v3.0", fps, features, path templates
+    meta/stats.json                             per-feature mean/std/min/max/count over all frames
+    meta/tasks.parquet                          task_index + the task text (the pandas index column)
+    meta/episodes/chunk-000/file-000.parquet    one row per episode: length, tasks, data file, frame range
+    data/chunk-000/file-000.parquet             one row per frame, episodes back to back
+
+Features: ``observation.images.<view>`` (dtype ``image``: PNG bytes in a ``{bytes, path}`` struct,
+lossless), ``observation.state`` (18), ``observation.tactile`` (5, 120, 3, its own feature),
+``action`` (18), ``score``, and LeRobot's ``timestamp``/``frame_index``/``episode_index``/``index``/
+``task_index``. retouch-rl's own metadata (task names, layout, split, per-episode score/success)
+rides along in ``info.json["retouch_rl"]`` and ``retouch_rl/*`` episode columns; a dataset without
+them (a real recording) imports with defaults. ``video`` image features are not decoded here.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from ..layout import TactileLayout, builtin_layout
+from ..schema import SCHEMA_VERSION, STATE_DIM, TACTILE_FRAME
+from . import format as fmt
+from .dataset import DemoDataset, finalize_dataset
+from .episode_writer import EpisodeWriter
+from .png import decode_png, encode_png
+from .split import Split
+
+CODEBASE_VERSION = "v3.0"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+IMAGE_PREFIX = "observation.images."
+STATE, TACTILE, ACTION, SCORE = "observation.state", "observation.tactile", "action", "score"
+JOINTS = [f"arm_{i}" for i in range(6)] + [f"hand_{i}" for i in range(12)]
+_IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+def _features(ds: DemoDataset) -> dict:
+    h, w, c = ds.meta.image_shape
+    scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    return {
+        **{IMAGE_PREFIX + v: {"dtype": "image", "shape": [h, w, c], "names": ["height", "width", "channels"]} for v in ds.meta.views},
+        STATE: {"dtype": "float32", "shape": [STATE_DIM], "names": JOINTS},
+        TACTILE: {"dtype": "float32", "shape": list(TACTILE_FRAME), "names": ["finger", "taxel", "axis"]},
+        ACTION: {"dtype": "float32", "shape": [STATE_DIM], "names": JOINTS},
+        SCORE: scalar("float32"),
+        "timestamp": scalar("float32"),
+        "frame_index": scalar("int64"),
+        "episode_index": scalar("int64"),
+        "index": scalar("int64"),
+        "task_index": scalar("int64"),
+    }
+
+
+def _fixed_list(x: np.ndarray) -> pa.Array:
+    """(N, *shape) float32 -> nested fixed-size lists, the parquet form of an ArrayND feature."""
+    arr = pa.array(np.ascontiguousarray(x, np.float32).reshape(-1))
+    for d in reversed(x.shape[1:]):
+        arr = pa.FixedSizeListArray.from_arrays(arr, d)
+    return arr
+
+
+def _from_list(col: pa.ChunkedArray | pa.Array, shape: Sequence[int], name: str) -> np.ndarray:
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    for _ in shape:
+        arr = arr.flatten()
+    flat = arr.to_numpy(zero_copy_only=False).astype(np.float32)
+    n = len(col)
+    if flat.size != n * int(np.prod(shape)):
+        raise ValueError(f"{name}: expected {n} x {tuple(shape)} values, got {flat.size}")
+    return flat.reshape(n, *shape)
+
+
+def _task_texts(ds: DemoDataset) -> list[str]:
+    return [ds.meta.instruction(t) for t in ds.meta.tasks]
+
+
+def _episode_table(ds: DemoDataset, e: int, start_index: int) -> pa.Table:
+    ep, a = ds.episodes[e], ds.arrays(e)
+    n = ep.length
+    cols = {IMAGE_PREFIX + v: pa.array([{"bytes": encode_png(np.asarray(img)), "path": None} for img in a[fmt.image_field(v)]], _IMAGE_TYPE) for v in ds.meta.views}
+    cols.update(
+        {
+            STATE: _fixed_list(np.asarray(a["proprio"])),
+            TACTILE: _fixed_list(np.asarray(a["tactile"])),
+            ACTION: _fixed_list(np.asarray(a["action"])),
+            SCORE: pa.array(np.asarray(a["score"], np.float32)),
+            "timestamp": pa.array((np.arange(n) / ds.meta.fps).astype(np.float32)),
+            "frame_index": pa.array(np.arange(n, dtype=np.int64)),
+            "episode_index": pa.array(np.full(n, e, np.int64)),
+            "index": pa.array(np.arange(start_index, start_index + n, dtype=np.int64)),
+            "task_index": pa.array(np.full(n, ep.task_id, np.int64)),
+        }
+    )
+    return pa.table(cols)
+
+
+def _tasks_table(texts: list[str]) -> pa.Table:
+    # pandas' to_parquet of a DataFrame indexed by the task text, as LeRobot writes it.
+    pandas_meta = {
+        "index_columns": ["__index_level_0__"],
+        "column_indexes": [],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+            {"name": None, "field_name": "__index_level_0__", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+        ],
+    }
+    table = pa.table({"task_index": pa.array(range(len(texts)), pa.int64()), "__index_level_0__": pa.array(texts, pa.string())})
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
+class _Moments:
+    def __init__(self):
+        self.n, self.s, self.ss, self.lo, self.hi = 0, 0.0, 0.0, None, None
+
+    def add(self, x: np.ndarray) -> None:
+        x = x.astype(np.float64)
+        self.n += len(x)
+        self.s = self.s + x.sum(0)
+        self.ss = self.ss + (x**2).sum(0)
+        self.lo = x.min(0) if self.lo is None else np.minimum(self.lo, x.min(0))
+        self.hi = x.max(0) if self.hi is None else np.maximum(self.hi, x.max(0))
+
+    def to_dict(self) -> dict:
+        mean = self.s / self.n
+        std = np.sqrt(np.maximum(self.ss / self.n - mean**2, 0))
+        return {"mean": np.atleast_1d(mean).tolist(), "std": np.atleast_1d(std).tolist(), "min": np.atleast_1d(self.lo).tolist(), "max": np.atleast_1d(self.hi).tolist(), "count": [self.n]}
+
+
+def export_lerobot(dataset: DemoDataset | str | Path, out: str | Path, *, data_files_size_in_mb: float = 100, chunks_size: int = 1000, robot_type: str = "retouch_sim_hand") -> Path:
+    """Write ``dataset`` as a LeRobot v3.0 folder at ``out`` (which must not exist yet)."""
+    ds = dataset if isinstance(dataset, DemoDataset) else DemoDataset(dataset)
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise ValueError(f"{out}: export target exists and is not empty")
+    (out / "meta").mkdir(parents=True, exist_ok=True)
+    moments = {k: _Moments() for k in (STATE, TACTILE, ACTION)}
+    episodes, writer, chunk, file, written, index = [], None, 0, 0, 0, 0
+    limit = data_files_size_in_mb * 1024 * 1024
+    for e in range(len(ds)):
+        table = _episode_table(ds, e, index)
+        if writer is not None and written + table.nbytes > limit:
+            writer.close()
+            writer, written = None, 0
+            file += 1
+            chunk, file = (chunk + 1, 0) if file >= chunks_size else (chunk, file)
+        if writer is None:
+            path = out / DATA_PATH.format(chunk_index=chunk, file_index=file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            writer = pq.ParquetWriter(path, table.schema)
+        writer.write_table(table)
+        written += table.nbytes
+        a = ds.arrays(e)
+        moments[STATE].add(np.asarray(a["proprio"]))
+        moments[ACTION].add(np.asarray(a["action"]))
+        moments[TACTILE].add(np.asarray(a["tactile"]))
+        ep = ds.episodes[e]
+        episodes.append(
+            {
+                "episode_index": e,
+                "tasks": [ds.meta.instruction(ep.task)],
+                "length": ep.length,
+                "data/chunk_index": chunk,
+                "data/file_index": file,
+                "dataset_from_index": index,
+                "dataset_to_index": index + ep.length,
+                "meta/episodes/chunk_index": 0,
+                "meta/episodes/file_index": 0,
+                "retouch_rl/task": ep.task,
+                "retouch_rl/setting": ep.setting,
+                "retouch_rl/score": ep.score,
+                "retouch_rl/success": ep.success,
+                "retouch_rl/seed": -1 if ep.seed is None else int(ep.seed),
+            }
+        )
+        index += ep.length
+    if writer is not None:
+        writer.close()
+    ep_path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
+    ep_path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(episodes), ep_path)
+    pq.write_table(_tasks_table(_task_texts(ds)), out / "meta" / "tasks.parquet")
+    info = {
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": robot_type,
+        "total_episodes": len(ds),
+        "total_frames": index,
+        "total_tasks": len(ds.meta.tasks),
+        "chunks_size": chunks_size,
+        "data_files_size_in_mb": data_files_size_in_mb,
+        "video_files_size_in_mb": 200,
+        "fps": ds.meta.fps,
+        "splits": {"train": f"0:{len(ds)}"},
+        "data_path": DATA_PATH,
+        "video_path": VIDEO_PATH,
+        "features": _features(ds),
+        "retouch_rl": {
+            "schema_version": SCHEMA_VERSION,
+            "tasks": list(ds.meta.tasks),
+            "instructions": dict(ds.meta.instructions),
+            "views": list(ds.meta.views),
+            "layout": ds.meta.layout.to_dict(),
+            "layout_fingerprint": ds.meta.layout_fingerprint,
+            "split": ds.split.to_dict(),
+        },
+    }
+    fmt.write_json_atomic(out / "meta" / "info.json", info)
+    stats = {k: m.to_dict() for k, m in moments.items() if m.n}
+    stats = {k: {s: (np.asarray(v).reshape(TACTILE_FRAME).tolist() if k == TACTILE and s != "count" else v) for s, v in d.items()} for k, d in stats.items()}
+    fmt.write_json_atomic(out / "meta" / "stats.json", stats)
+    return out
+
+
+def read_lerobot_tasks(root: Path) -> dict[int, str]:
+    """``meta/tasks.parquet`` -> {task_index: task text}, as TorchRL's LeRobot reader parses it."""
+    out = {}
+    for row in pq.read_table(root / "meta" / "tasks.parquet").to_pylist():
+        text = row.get("task", row.get("__index_level_0__"))
+        out[int(row["task_index"])] = str(text)
+    return out
+
+
+def read_lerobot_episodes(root: Path) -> list[dict]:
+    rows = []
+    for f in sorted((root / "meta" / "episodes").rglob("*.parquet")):
+        rows.extend(pq.read_table(f).to_pylist())
+    return sorted(rows, key=lambda r: int(r["episode_index"]))
+
+
+def import_lerobot(
+    src: str | Path,
+    dst: str | Path,
+    *,
+    layout: TactileLayout | None = None,
+    views: Sequence[str] | None = None,
+    task_names: Mapping[str, str] | None = None,
+) -> DemoDataset:
+    """Read a LeRobot v3 folder ``src`` into a new retouch-rl dataset at ``dst``.
+
+    ``views``: which ``observation.images.<view>`` features to keep (default: all). ``task_names``:
+    task text -> short task name (default: the names stored by ``export_lerobot``, else the text).
+    """
+    src, dst = Path(src), Path(dst)
+    info_path = src / "meta" / "info.json"
+    info = fmt.read_json(info_path, "LeRobot info")
+    version = str(info.get("codebase_version", ""))
+    if not version.startswith("v3"):
+        raise ValueError(f"{info_path}: codebase_version {version!r}; this reader expects the v3 layout")
+    feats = info.get("features", {})
+    extra = info.get("retouch_rl", {})
+    if extra and extra.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(f"{info_path}: schema version mismatch: retouch_rl.schema_version={extra.get('schema_version')!r}, expected {SCHEMA_VERSION}")
+    _check_feature(feats, TACTILE, TACTILE_FRAME, info_path)
+    _check_feature(feats, STATE, (STATE_DIM,), info_path)
+    _check_feature(feats, ACTION, (STATE_DIM,), info_path)
+    image_keys = [k for k in feats if k.startswith(IMAGE_PREFIX)]
+    views = list(views) if views is not None else extra.get("views", [k[len(IMAGE_PREFIX):] for k in image_keys])
+    for v in views:
+        f = feats.get(IMAGE_PREFIX + v)
+        if f is None or f.get("dtype") != "image":
+            raise ValueError(f"{info_path}: feature {IMAGE_PREFIX + v!r} must exist with dtype 'image' (got {None if f is None else f.get('dtype')!r}); video features are not decoded")
+    texts = read_lerobot_tasks(src)
+    name_of = dict(task_names or {}) or {extra["instructions"].get(t, t): t for t in extra.get("tasks", [])} or {t: t for t in texts.values()}
+    tasks = list(extra.get("tasks") or [name_of.get(texts[i], texts[i]) for i in sorted(texts)])
+    shape = feats[IMAGE_PREFIX + views[0]]["shape"] if views else [1, 1, 3]
+    writer = EpisodeWriter(
+        dst,
+        tasks=tasks,
+        control_dt=1.0 / float(info["fps"]),
+        views=views,
+        image_shape=shape,
+        layout=layout or (TactileLayout.from_dict(extra["layout"]) if "layout" in extra else builtin_layout()),
+        instructions={name_of.get(t, t): t for t in texts.values()},
+    )
+    if writer.num_episodes():
+        raise ValueError(f"{dst}: import target already holds {writer.num_episodes()} episodes")
+    tables: dict[Path, pa.Table] = {}
+    for row in read_lerobot_episodes(src):
+        path = src / info.get("data_path", DATA_PATH).format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+        if path not in tables:
+            tables.clear()  # one data file in memory at a time
+            tables[path] = pq.read_table(path)
+        table = tables[path]
+        e = int(row["episode_index"])
+        frames = table.filter(pc.equal(table["episode_index"], e))
+        if frames.num_rows != int(row["length"]):
+            raise ValueError(f"{path}: episode {e} has {frames.num_rows} frames, meta/episodes says {row['length']}")
+        frames = frames.sort_by("frame_index")
+        steps = {
+            "tactile": _from_list(frames[TACTILE], TACTILE_FRAME, f"{path}:{TACTILE}"),
+            "proprio": _from_list(frames[STATE], (STATE_DIM,), f"{path}:{STATE}"),
+            "action": _from_list(frames[ACTION], (STATE_DIM,), f"{path}:{ACTION}"),
+        }
+        if SCORE in frames.column_names:
+            steps["score"] = frames[SCORE].to_numpy().astype(np.float32)
+        for v in views:
+            imgs = frames[IMAGE_PREFIX + v].to_pylist()
+            steps[f"images/{v}"] = np.stack([decode_png(im["bytes"], f"{path}:{IMAGE_PREFIX + v}") for im in imgs])
+        task = row.get("retouch_rl/task") or name_of.get(texts[int(frames["task_index"][0].as_py())], texts[int(frames["task_index"][0].as_py())])
+        seed = row.get("retouch_rl/seed", -1)
+        writer.write(
+            {k: np.asarray(x) for k, x in steps.items()},
+            task=task,
+            success=bool(row.get("retouch_rl/success", True)),
+            score=row.get("retouch_rl/score"),
+            setting=row.get("retouch_rl/setting") or "standard",
+            seed=None if seed is None or seed < 0 else int(seed),
+        )
+    if "split" in extra:
+        split = Split.from_dict(extra["split"], info_path)
+        fmt.write_json_atomic(dst / fmt.SPLIT_FILE, split.to_dict())
+        ds = DemoDataset(dst)
+        ds.stats  # computed on the imported train split and cached
+        return DemoDataset(dst)
+    return finalize_dataset(dst)
+
+
+def _check_feature(feats: dict, key: str, shape: Sequence[int], path: Path) -> None:
+    f = feats.get(key)
+    if f is None:
+        raise ValueError(f"{path}: missing feature {key!r} with shape {list(shape)}")
+    if [int(s) for s in f.get("shape", [])] != list(shape):
+        raise ValueError(f"{path}: feature {key!r} has shape {f.get('shape')}, expected {list(shape)}")
