@@ -69,7 +69,7 @@ VARIANTS: dict[str, VariantSwitches] = {
 class PolicyConfig:
     """Every hyper-parameter of the ReTouch policy. Defaults are the ``small`` preset."""
 
-    preset: str = "small"
+    name: str = "small"  # the size preset these values came from
     variant: str = "full"
     # Vision: one patch embedding shared by the views, plus a per-view embedding.
     views: tuple[str, ...] = VIEWS
@@ -177,14 +177,14 @@ class PolicyConfig:
 
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(
-        preset="tiny", image_size=32, patch_size=16, max_text_bytes=32, text_patch=4,
+        name="tiny", image_size=32, patch_size=16, max_text_bytes=32, text_patch=4,
         num_layers=2, ctx_dim=64, ctx_heads=4, ctx_mlp=128, head_dim=16, kv_heads=2,
         expert_dim=32, expert_heads=2, expert_mlp=64, tpe_preset="tiny", flat_hidden=32,
         align_layer=1, projector_dim=32, time_embed_dim=16,
     ),
     "small": PolicyConfig(),
     "paper": PolicyConfig(
-        preset="paper", image_size=224, patch_size=14, max_text_bytes=192, text_patch=4,
+        name="paper", image_size=224, patch_size=14, max_text_bytes=192, text_patch=4,
         num_layers=18, ctx_dim=2048, ctx_heads=8, ctx_mlp=16384, head_dim=256, kv_heads=1,
         expert_dim=1024, expert_heads=8, expert_mlp=4096, tpe_preset="paper", flat_hidden=1024,
         align_layer=12, projector_dim=1024, time_embed_dim=1024,
