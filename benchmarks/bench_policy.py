@@ -15,31 +15,11 @@ import statistics
 import time
 
 import torch
-from tensordict import TensorDict
 
 from retouch_rl.modules.configuration import PolicyConfig
-from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.modules.policy import ReTouchPolicy, example_inputs
 from retouch_rl.objectives.policy_loss import ReTouchLoss
-from retouch_rl.schema import HORIZON, REFINE_OFFSETS, STATE_DIM, TACTILE_FRAME, Keys
-
-
-def make_batch(cfg: PolicyConfig, batch: int, seed: int = 0) -> TensorDict:
-    """A synthetic training batch with every key of the data contract."""
-    g = torch.Generator().manual_seed(seed)
-    s = cfg.image_size
-    td = TensorDict(
-        {(Keys.IMAGES, v): torch.randint(0, 256, (batch, s, s, 3), dtype=torch.uint8, generator=g) for v in cfg.views},
-        batch_size=[batch],
-    )
-    td[Keys.PROPRIO] = torch.randn(batch, STATE_DIM, generator=g)
-    td[Keys.TASK_ID] = torch.randint(0, cfg.num_tasks, (batch,), generator=g)
-    td.set_non_tensor(Keys.INSTRUCTION, "Press the pipette button with the thumb")
-    td[Keys.TACTILE_WINDOW] = torch.rand(batch, 10, *TACTILE_FRAME, generator=g) * 2
-    td[Keys.ACTION_CHUNK] = torch.randn(batch, HORIZON, STATE_DIM, generator=g)
-    td[Keys.ACTION_MASK] = torch.ones(batch, HORIZON, dtype=torch.bool)
-    td[Keys.FUTURE_TACTILE] = torch.rand(batch, HORIZON, *TACTILE_FRAME, generator=g) * 2
-    td[Keys.OFFSET_TACTILE_WINDOWS] = torch.rand(batch, len(REFINE_OFFSETS), 10, *TACTILE_FRAME, generator=g) * 2
-    return td
+from retouch_rl.schema import REFINE_OFFSETS
 
 
 def median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -59,7 +39,7 @@ def peak_rss_mb() -> float:
 
 def bench_inference(cfg: PolicyConfig, repeats: int) -> dict[str, float]:
     policy = ReTouchPolicy(cfg, deploy=True).eval()
-    td = make_batch(cfg, 1)
+    td = example_inputs(cfg, 1)
     with torch.inference_mode():
         policy.full_pass(td)
         full = median_ms(lambda: policy.full_pass(td), repeats)
@@ -78,7 +58,7 @@ def bench_train(cfg: PolicyConfig, batch: int, repeats: int) -> tuple[float, flo
     policy = ReTouchPolicy(cfg)
     loss_fn = ReTouchLoss(policy, seed=0)
     opt = torch.optim.AdamW(policy.parameters(), lr=1e-4)
-    td = make_batch(cfg, batch)
+    td = example_inputs(cfg, batch)
 
     def step():
         losses = loss_fn(td)

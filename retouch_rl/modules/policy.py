@@ -29,7 +29,7 @@ from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.context_backbone import ContextBackbone, ScratchContextBackbone, instruction_strings
 from retouch_rl.modules.flow_matching import sample_noise
 from retouch_rl.modules.refinement import RefinementOperator, offsets_tensor, refine_chunk
-from retouch_rl.schema import FORCE_AXES, HISTORY, HORIZON, STATE_DIM, TACTILE_FRAME, Keys, check_tensor
+from retouch_rl.schema import HISTORY, HORIZON, REFINE_OFFSETS, STATE_DIM, TACTILE_FRAME, Keys, check_tensor
 
 STD_FLOOR = 1e-4  # joints that never move in the demos keep a finite scale
 
@@ -263,6 +263,26 @@ class ReTouchPolicy(nn.Module):
         policy = cls(PolicyConfig(**meta["config"]), layout, deploy=True)
         policy.load_state_dict(load_file(str(path / "model.safetensors")), strict=True)
         return policy.eval()
+
+
+def example_inputs(cfg: PolicyConfig, batch: int = 1, seed: int = 0) -> TensorDict:
+    """A random ``(B,)`` batch with every key ``full_pass`` and ``ReTouchLoss`` read (smoke tests, benchmarks).
+
+    Taxel forces are in [0, 2) N, so some exceed the contact threshold; images are uint8 noise.
+    """
+    g = torch.Generator().manual_seed(seed)
+    s = cfg.image_size
+    images = {v: torch.randint(0, 256, (batch, s, s, 3), dtype=torch.uint8, generator=g) for v in cfg.views}
+    td = TensorDict({Keys.IMAGES: TensorDict(images, batch_size=[batch])}, batch_size=[batch])
+    td[Keys.PROPRIO] = torch.randn(batch, STATE_DIM, generator=g)
+    td[Keys.TASK_ID] = torch.randint(0, cfg.num_tasks, (batch,), generator=g)
+    td.set_non_tensor(Keys.INSTRUCTION, "Press the pipette button with the thumb")
+    td[Keys.TACTILE_WINDOW] = torch.rand(batch, HISTORY, *TACTILE_FRAME, generator=g) * 2
+    td[Keys.ACTION_CHUNK] = torch.randn(batch, HORIZON, STATE_DIM, generator=g)
+    td[Keys.ACTION_MASK] = torch.ones(batch, HORIZON, dtype=torch.bool)
+    td[Keys.FUTURE_TACTILE] = torch.rand(batch, HORIZON, *TACTILE_FRAME, generator=g) * 2
+    td[Keys.OFFSET_TACTILE_WINDOWS] = torch.rand(batch, len(REFINE_OFFSETS), HISTORY, *TACTILE_FRAME, generator=g) * 2
+    return td
 
 
 def _batched(td: TensorDict, fn) -> TensorDict:
