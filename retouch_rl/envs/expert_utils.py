@@ -1,0 +1,74 @@
+"""Building blocks of the scripted experts: hand postures, hand orientations, bounded reaching.
+
+Experts are closed-loop state-feedback controllers: each control step they read privileged state
+(object poses, joint positions), pick the phase that state calls for, and command a bounded step
+toward that phase's goal. ``reach`` turns a Cartesian goal for any site into 18 joint targets.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from retouch_rl.envs.robot import ARM_JOINTS, HAND_JOINTS
+
+N_ARM = len(ARM_JOINTS)
+
+
+def hand_posture(**joints: float) -> np.ndarray:
+    """``(12,)`` hand joint targets; unnamed joints are 0 (open)."""
+    unknown = sorted(set(joints) - set(HAND_JOINTS))
+    if unknown:
+        raise ValueError(f"hand_posture: unknown hand joints {unknown}; valid: {list(HAND_JOINTS)}")
+    return np.array([joints.get(n, 0.0) for n in HAND_JOINTS])
+
+
+OPEN = hand_posture()
+# Index finger straight out, the other fingers curled into a fist, thumb straight beside the palm.
+POINT = hand_posture(middle_mcp=1.6, middle_pip=1.8, ring_mcp=1.6, ring_pip=1.8, little_mcp=1.6, little_pip=1.8)
+
+
+def hand_down(yaw: float = 0.0) -> np.ndarray:
+    """Hand rotation (columns: hand x, y, z in world): fingers down, palm toward -x turned by ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rz @ np.array([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def hand_palm_down(pitch: float, yaw: float = 0.0) -> np.ndarray:
+    """Hand rotation: palm facing down, fingers forward (+x turned by ``yaw``) and tilted down by
+    ``pitch``. A straight finger's pad (which leans 0.45 rad toward the tip) faces straight down
+    at ``pitch = 0.45``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    cb, sb = np.cos(pitch), np.sin(pitch)
+    x = np.array([-sb, 0.0, -cb])  # palmar normal, mostly down
+    z = np.array([cb, 0.0, -sb])  # fingers, forward and down
+    return rz @ np.stack([x, np.cross(z, x), z], axis=1)
+
+
+def hand_side(yaw: float = 0.0) -> np.ndarray:
+    """Hand rotation for a side power grasp: fingers horizontal along +x turned by ``yaw``, finger
+    row vertical (index on top), palm facing the object sideways (+y side of the hand is up)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    # hand z (fingers) -> +x, hand y (toward index) -> +z, hand x (palm normal) = y cross z -> -y
+    return rz @ np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def step_toward(current: np.ndarray, goal: np.ndarray, max_step: float) -> np.ndarray:
+    """``current`` moved toward ``goal`` by at most ``max_step`` (Euclidean)."""
+    delta = np.asarray(goal, dtype=np.float64) - current
+    n = np.linalg.norm(delta)
+    return goal if n <= max_step else current + delta * (max_step / n)
+
+
+def reach(sim, site: int, pos: np.ndarray, hand: np.ndarray, mat: np.ndarray | None) -> np.ndarray:
+    """``(18,)`` targets: arm IK (from the current posture) putting ``site`` at ``pos`` with the hand
+    rotation ``mat``, with the hand joints at ``hand`` (12,)."""
+    q = sim.data.qpos[sim.qpos_adr].astype(np.float64)
+    q[N_ARM:] = hand
+    return sim.ik.solve(q, site, np.asarray(pos, dtype=np.float64), mat)
+
+
+def blend(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
+    t = float(np.clip(t, 0.0, 1.0))
+    return (1 - t) * a + t * b

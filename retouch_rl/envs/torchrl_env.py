@@ -1,0 +1,189 @@
+"""TorchRL side: a native batched ``EnvBase`` over ``num_envs`` simulations of one task.
+
+Keys (per env; a leading ``[num_envs]`` dim when ``num_envs > 1``):
+``tactile`` (5, 120, 3), ``tactile_window`` (10, 5, 120, 3), ``proprio`` (18,),
+``("images", view)`` (H, W, 3) uint8 for each view when ``render=True``, ``instruction`` (str),
+``task_id`` (), ``score`` (), ``success`` (), ``expert_action`` (18,) with ``expert_labels=True``;
+``action`` (18,); ``reward`` (1,) = credit gained; ``done``/``terminated``/``truncated`` (1,).
+
+The simulations are stepped in one process, one after the other: MuJoCo's step is far cheaper
+than a process hop on two cores (``benchmarks/bench_env.py`` measures it).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from retouch_rl.envs.config import SimConfig
+from retouch_rl.envs.gym_env import TactileHandEnv
+from retouch_rl.schema import HISTORY, STATE_DIM, TACTILE_FRAME, VIEWS, Keys
+
+
+class TactileHandTorchEnv(EnvBase):
+    """``num_envs`` copies of one task, batched natively (see module docstring for the keys)."""
+
+    def __init__(
+        self,
+        task: str,
+        setting: str = "standard",
+        num_envs: int = 1,
+        render: bool = True,
+        image_size: int = 96,
+        seed: int = 0,
+        expert_labels: bool = False,
+        cfg: SimConfig | None = None,
+        device: str | torch.device = "cpu",
+    ):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs: expected >= 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        batch = torch.Size([self.num_envs]) if self.num_envs > 1 else torch.Size([])
+        super().__init__(batch_size=batch, device=device)
+        self.envs = [TactileHandEnv(task, setting, render, image_size, cfg) for _ in range(self.num_envs)]
+        self.task = task
+        self.setting = setting
+        self.render_images = bool(render)
+        self.image_size = int(image_size)
+        self.expert_labels = bool(expert_labels)
+        self.control_dt = self.envs[0].control_dt
+        self.instruction = self.envs[0].instruction
+        self._episodes = np.zeros(self.num_envs, dtype=np.int64)
+        self._make_specs()
+        self.set_seed(seed)
+
+    # ---- specs ---------------------------------------------------------------------------------
+    def _make_specs(self) -> None:
+        b = self.batch_size
+        sim = self.envs[0].sim
+        low = torch.as_tensor(sim.low, dtype=torch.float32).expand(*b, STATE_DIM)
+        high = torch.as_tensor(sim.high, dtype=torch.float32).expand(*b, STATE_DIM)
+        obs = {
+            Keys.TACTILE: Unbounded((*b, *TACTILE_FRAME), dtype=torch.float32),
+            Keys.TACTILE_WINDOW: Unbounded((*b, HISTORY, *TACTILE_FRAME), dtype=torch.float32),
+            Keys.PROPRIO: Unbounded((*b, STATE_DIM), dtype=torch.float32),
+            Keys.TASK_ID: Categorical(7, shape=b, dtype=torch.int64),
+            Keys.SCORE: Bounded(0.0, 1.0, shape=b, dtype=torch.float32),
+            Keys.SUCCESS: Categorical(2, shape=b, dtype=torch.bool),
+            Keys.INSTRUCTION: NonTensor(shape=b, example_data=self.instruction),
+        }
+        if self.expert_labels:
+            obs[Keys.EXPERT_ACTION] = Bounded(low.clone(), high.clone(), shape=(*b, STATE_DIM), dtype=torch.float32)
+        if self.render_images:
+            s = self.image_size
+            obs[Keys.IMAGES] = Composite(
+                {v: Bounded(0, 255, shape=(*b, s, s, 3), dtype=torch.uint8) for v in VIEWS}, shape=b
+            )
+        self.observation_spec = Composite(obs, shape=b)
+        self.action_spec = Bounded(low.clone(), high.clone(), shape=(*b, STATE_DIM), dtype=torch.float32)
+        self.reward_spec = Unbounded((*b, 1), dtype=torch.float32)
+        self.done_spec = Composite(
+            {k: Categorical(2, shape=(*b, 1), dtype=torch.bool) for k in ("done", "terminated", "truncated")},
+            shape=b,
+        )
+
+    # ---- EnvBase hooks -------------------------------------------------------------------------
+    def _set_seed(self, seed: int | None) -> None:
+        self._seed = 0 if seed is None else int(seed)
+        self._episodes[:] = 0
+
+    def _episode_seed(self, i: int) -> int:
+        """Seed of env ``i``'s next episode: a pure function of (seed, env index, episode count)."""
+        ss = np.random.SeedSequence([self._seed, i, int(self._episodes[i])])
+        self._episodes[i] += 1
+        return int(ss.generate_state(1)[0])
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        mask = self._reset_mask(tensordict)
+        for i, env in enumerate(self.envs):
+            if mask[i]:
+                env.reset(seed=self._episode_seed(i))
+        dones = torch.zeros((self.num_envs, 1), dtype=torch.bool)
+        return self._pack(dones, dones, dones, reward=None)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(Keys.ACTION).detach().cpu().numpy().reshape(self.num_envs, STATE_DIM)
+        rewards = np.zeros((self.num_envs, 1), dtype=np.float32)
+        term = torch.zeros((self.num_envs, 1), dtype=torch.bool)
+        trunc = torch.zeros_like(term)
+        for i, env in enumerate(self.envs):
+            _, r, te, tr, _ = env.step(action[i])
+            rewards[i, 0], term[i, 0], trunc[i, 0] = r, te, tr
+        return self._pack(term | trunc, term, trunc, reward=torch.from_numpy(rewards))
+
+    def _reset_mask(self, tensordict) -> np.ndarray:
+        if tensordict is None or "_reset" not in tensordict.keys():
+            return np.ones(self.num_envs, dtype=bool)
+        return tensordict.get("_reset").reshape(self.num_envs).cpu().numpy().astype(bool)
+
+    def _pack(self, done, terminated, truncated, reward) -> TensorDictBase:
+        sims = [e.sim for e in self.envs]
+        data = {
+            Keys.TACTILE: torch.from_numpy(np.stack([s.tactile for s in sims])),
+            Keys.TACTILE_WINDOW: torch.from_numpy(np.stack([s.tactile_window for s in sims])),
+            Keys.PROPRIO: torch.from_numpy(np.stack([s.proprio for s in sims])),
+            Keys.TASK_ID: torch.full((self.num_envs,), self.envs[0].task_id, dtype=torch.int64),
+            Keys.SCORE: torch.tensor([s.status.credit for s in sims], dtype=torch.float32),
+            Keys.SUCCESS: torch.tensor([s.status.success for s in sims], dtype=torch.bool),
+            "done": done,
+            "terminated": terminated,
+            "truncated": truncated,
+        }
+        if reward is not None:
+            data["reward"] = reward
+        if self.expert_labels:
+            data[Keys.EXPERT_ACTION] = torch.from_numpy(np.stack([e.expert_action() for e in self.envs]))
+        if self.render_images:
+            views = [e.images() for e in self.envs]
+            data[Keys.IMAGES] = {v: torch.from_numpy(np.stack([im[v] for im in views])) for v in VIEWS}
+        td = TensorDict(data, batch_size=[self.num_envs], device=self.device)
+        if self.num_envs == 1:
+            td = td[0]
+            td.set_non_tensor(Keys.INSTRUCTION, self.instruction)
+        else:
+            text = [NonTensorData(self.instruction, device=self.device) for _ in self.envs]
+            td.set(Keys.INSTRUCTION, NonTensorStack(*text))
+        return td
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        for env in getattr(self, "envs", []):
+            env.close()
+        super().close(raise_if_closed=raise_if_closed)
+
+
+class CopyExpertAction(torch.nn.Module):
+    """Identity: the expert's label is the action."""
+
+    def forward(self, expert_action: torch.Tensor) -> torch.Tensor:
+        return expert_action.clone()
+
+
+def expert_policy() -> TensorDictModule:
+    """A policy that plays the env's ``expert_action`` (needs ``make_env(..., expert_labels=True)``)."""
+    return TensorDictModule(CopyExpertAction(), in_keys=[Keys.EXPERT_ACTION], out_keys=[Keys.ACTION])
+
+
+def make_env(
+    task: str,
+    setting: str = "standard",
+    num_envs: int = 1,
+    render: bool = True,
+    image_size: int = 96,
+    seed: int = 0,
+    expert_labels: bool = False,
+    **kw,
+) -> TactileHandTorchEnv:
+    """A TorchRL env of ``task`` (one of ``TASKS``) in ``setting`` (one of ``SETTINGS[task]``).
+
+    Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or ``cfg=SimConfig(...)``.
+    """
+    cfg = kw.pop("cfg", None) or SimConfig()
+    fields = set(SimConfig.__dataclass_fields__)
+    unknown = sorted(set(kw) - fields)
+    if unknown:
+        raise ValueError(f"make_env: unknown options {unknown}; valid SimConfig fields: {sorted(fields)}")
+    cfg = cfg.with_(**kw) if kw else cfg
+    return TactileHandTorchEnv(task, setting, num_envs, render, image_size, seed, expert_labels, cfg)
