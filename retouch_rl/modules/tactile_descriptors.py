@@ -46,8 +46,19 @@ def patch_statistics(
     weight_sum = torch.einsum("...fn,fpn->...fp", w, masks)
     gated_sum = torch.einsum("...fnc,fpn->...fpc", w[..., None] * f, masks)
     mean_force = gated_sum / weight_sum.clamp_min(eps)[..., None]
-    # Masked max: |f| and ||f|| are >= 0 and no patch is empty, so zeroing non-members is exact.
-    max_abs = (f.abs()[..., None, :, :] * masks[..., None]).amax(dim=-2)  # (..., F, P, 3)
-    strength = (norm[..., None, :] * masks).amax(dim=-1)  # (..., F, P)
+    max_abs = _patch_max(f.abs(), masks)  # (..., F, P, 3)
+    strength = _patch_max(norm[..., None], masks).squeeze(-1)  # (..., F, P)
     area = weight_sum / masks.sum(-1)
     return PatchStatistics(weight_sum, mean_force, max_abs, area, strength)
+
+
+def _patch_max(values: torch.Tensor, masks: torch.Tensor) -> torch.Tensor:
+    """Per-patch max of non-negative ``values`` ``(..., F, N, C)`` -> ``(..., F, P, C)``.
+
+    A scatter-max from zeros is exact because the values are >= 0 and no patch is empty; it is
+    several times faster than masking an ``(F, P, N)`` broadcast.
+    """
+    F, P, _ = masks.shape
+    index = masks.argmax(dim=-2)[:, :, None].expand(values.shape)  # patch of each taxel
+    out = values.new_zeros(*values.shape[:-2], P, values.shape[-1])
+    return out.scatter_reduce(-2, index, values, reduce="amax", include_self=True)

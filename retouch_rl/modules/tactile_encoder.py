@@ -160,6 +160,10 @@ class TactilePatchEncoder(nn.Module):
                     f"(B, {', '.join(map(str, self.frame_shape))}), got {tuple(x.shape)}"
                 )
             check_tensor(name, x, self.frame_shape)
+        return self._tokens(x)
+
+    def _tokens(self, x: torch.Tensor) -> torch.Tensor:
+        """Unchecked ``frame_tokens``: ``(..., F, N, 3) -> (..., F, D)``."""
         stats = self.statistics(x)
         return self.pool_patches(self.embed_patches(stats.descriptor()), stats.area)
 
@@ -172,7 +176,7 @@ class TactilePatchEncoder(nn.Module):
         """Observed tactile context ``T_t``: ``(B, 10, F, N, 3) -> (B, 2F, D)``, pooled history first."""
         if self.cfg.validate:
             check_tensor(Keys.TACTILE_WINDOW, window, (self.cfg.history, *self.frame_shape), batch_dims=1)
-        z = self.frame_tokens(window, Keys.TACTILE_WINDOW)  # (B, 10, F, D)
+        z = self._tokens(window)  # (B, 10, F, D)
         weights = torch.softmax(self.history_logits, dim=0)
         history = torch.einsum("t,btfd->bfd", weights, z[:, :-1]) + self.type_embedding[0]
         current = z[:, -1] + self.type_embedding[1]
@@ -182,7 +186,7 @@ class TactilePatchEncoder(nn.Module):
         """Hindsight future-tactile tokens: ``(B, 16, F, N, 3) -> (B, 4F, D)``, segment-major."""
         if self.cfg.validate:
             check_tensor(Keys.FUTURE_TACTILE, future, (self.cfg.horizon, *self.frame_shape), batch_dims=1)
-        z = self.frame_tokens(future, Keys.FUTURE_TACTILE)  # (B, 16, F, D)
+        z = self._tokens(future)  # (B, 16, F, D)
         B, _, F, D = z.shape
         z = z.reshape(B, self.cfg.num_segments, self.cfg.segment, F, D)
         weights = torch.softmax(self.segment_logits, dim=0)
