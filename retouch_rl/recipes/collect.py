@@ -1,0 +1,187 @@
+"""Collect scripted-expert demonstrations into a dataset folder (keeps successful episodes only).
+
+``retouch-rl collect task=<name|all> episodes=N setting=standard out=<dir> [num_workers=auto]``
+
+``episodes`` is the number of successful demonstrations wanted per task. The experts run in the
+real MuJoCo envs through a TorchRL collector (``Collector``, or ``MultiSyncCollector`` with one env
+process per worker); finished trajectories are cut out of the collector's batches by their
+``("collector", "traj_ids")``, failed ones are counted and dropped, successful ones are written
+atomically by ``EpisodeWriter``. Rerunning the same command resumes: the episodes already stored
+count, and each run of a task draws fresh env seeds (``collect_state.json``), so nothing is
+duplicated or lost. The split and the train-split statistics are (re)written at the end.
+"""
+from __future__ import annotations
+
+import functools
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tqdm import tqdm
+
+from retouch_rl.data import EpisodeWriter, finalize_dataset
+from retouch_rl.data import format as fmt
+from retouch_rl.layout import builtin_layout
+from retouch_rl.schema import VIEWS, Keys
+
+STATE_FILE = "collect_state.json"
+STEP_KEYS = (Keys.TACTILE, Keys.PROPRIO, Keys.ACTION)
+
+
+def resolve_tasks(task: str) -> list[str]:
+    from retouch_rl.envs import SETTINGS, TASKS, registered_tasks
+
+    if task == "all":
+        return list(registered_tasks())
+    if task not in TASKS:
+        raise ValueError(f"task: unknown task {task!r}; valid: 'all' or one of {list(TASKS)}")
+    if task not in registered_tasks():
+        raise ValueError(f"task: {task!r} is not implemented yet; implemented tasks: {list(registered_tasks())}")
+    SETTINGS[task]  # noqa: B018  (validates the task's settings exist)
+    return [task]
+
+
+def resolve_workers(num_workers) -> int:
+    if num_workers in (None, "auto"):
+        return max(1, min(2, (os.cpu_count() or 1)))
+    n = int(num_workers)
+    if n < 1:
+        raise ValueError(f"num_workers: expected >= 1 or 'auto', got {num_workers}")
+    return n
+
+
+def round_seed(seed: int, task_id: int, setting: str, rnd: int, worker: int) -> int:
+    """Env seed of one worker in one collection run: runs never replay each other's episodes."""
+    ss = np.random.SeedSequence([seed, task_id, sum(map(ord, setting)), rnd, worker])
+    return int(ss.generate_state(1)[0] % (2**31))
+
+
+def make_collector(env_fns: list, frames_per_batch: int):
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    from retouch_rl.envs import expert_policy
+
+    if len(env_fns) == 1:
+        return Collector(env_fns[0], expert_policy(), frames_per_batch=frames_per_batch, total_frames=-1,
+                         auto_register_policy_transforms=False)
+    return MultiSyncCollector(
+        env_fns, expert_policy(), frames_per_batch=frames_per_batch * len(env_fns), total_frames=-1, num_threads=1,
+        auto_register_policy_transforms=False,  # the expert copies a label: it needs no env transforms
+    )
+
+
+class TrajectoryCutter:
+    """Accumulates collector batches per (worker, trajectory) and hands out finished episodes."""
+
+    def __init__(self, views) -> None:
+        self.views = list(views)
+        self.open: dict[tuple[int, int], list] = {}
+
+    def feed(self, batch):
+        """``batch``: (T,) or (W, T) collector output. Yields (worker, steps, score, success, instruction)."""
+        rows = batch.unsqueeze(0) if batch.ndim == 1 else batch
+        for w in range(rows.shape[0]):
+            row = rows[w]
+            traj = row["collector", "traj_ids"]
+            for tid in torch.unique_consecutive(traj).tolist():
+                seg = row[traj == tid]
+                self.open.setdefault((w, tid), []).append(self._steps(seg))
+                last = seg[-1]
+                if bool(last["next", "done"].reshape(-1)[0]):
+                    parts = self.open.pop((w, tid))
+                    steps = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+                    text = last.get(Keys.INSTRUCTION)
+                    text = text if isinstance(text, str) else str(getattr(text, "data", text))
+                    yield w, steps, float(last["next", Keys.SCORE]), bool(last["next", Keys.SUCCESS]), text
+
+    def _steps(self, seg) -> dict[str, torch.Tensor]:
+        out = {k: seg[k].clone() for k in STEP_KEYS}
+        out["score"] = seg["next", Keys.SCORE].clone()
+        for v in self.views:
+            out[f"images/{v}"] = seg[Keys.IMAGES, v].clone()
+        return out
+
+
+def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict, bar: tqdm) -> dict:
+    from retouch_rl.envs import make_env
+    from retouch_rl.envs.task import task_id as task_index
+
+    key = f"{task}/{cfg.setting}"
+    have = sum(1 for e in _stored(writer) if e["task"] == task and e["setting"] == cfg.setting)
+    need = int(cfg.episodes) - have
+    st = state.setdefault(key, {"runs": 0, "attempts": 0, "rejected": 0})
+    if need <= 0:
+        return st
+    rnd = st["runs"]
+    st["runs"] += 1
+    fmt.write_json_atomic(writer.root / STATE_FILE, state)  # before any episode: a resumed run never reuses seeds
+    workers = resolve_workers(cfg.num_workers)
+    seeds = [round_seed(int(cfg.seed), task_index(task), cfg.setting, rnd, w) for w in range(workers)]
+    env_fns = [
+        functools.partial(make_env, task, cfg.setting, render=True, image_size=int(cfg.image_size), seed=s, expert_labels=True)
+        for s in seeds
+    ]
+    collector = make_collector(env_fns, int(cfg.frames_per_batch))
+    cutter = TrajectoryCutter(VIEWS)
+    max_attempts = int(cfg.max_attempts_factor) * int(cfg.episodes) + 10
+    kept, scores, t0, steps = 0, [], time.time(), 0
+    try:
+        for batch in collector:
+            steps += batch.numel()
+            for w, ep, score, success, text in cutter.feed(batch):
+                st["attempts"] += 1
+                scores.append(score)
+                if success and kept < need:
+                    writer.write(ep, task=task, success=True, score=score, setting=cfg.setting,
+                                 instruction=text, seed=seeds[w], extra={"run": rnd, "worker": w})
+                    kept += 1
+                    bar.update(1)
+                elif not success:
+                    st["rejected"] += 1
+                fmt.write_json_atomic(writer.root / STATE_FILE, state)
+            bar.set_postfix(task=task, rejected=st["rejected"], steps_per_s=f"{steps / (time.time() - t0):.0f}",
+                            mean_score=f"{np.mean(scores):.2f}" if scores else "-")
+            if kept >= need:
+                break
+            if st["attempts"] >= max_attempts:
+                raise RuntimeError(
+                    f"collect: the {task} expert succeeded in {kept} of the last attempts "
+                    f"({st['rejected']} rejected in total); stopped after {st['attempts']} attempts"
+                )
+    finally:
+        collector.shutdown()
+    st["steps_per_s"] = steps / max(time.time() - t0, 1e-9)
+    return st
+
+
+def _stored(writer: EpisodeWriter) -> list[dict]:
+    return [fmt.read_json(p / fmt.EPISODE_FILE, "episode metadata") for p in sorted(writer.episodes_dir.glob("ep_*"))]
+
+
+def main(cfg: DictConfig) -> None:
+    from retouch_rl.envs import CONTROL_DT, TASKS
+
+    torch.set_num_threads(1)
+    if not cfg.get("out"):
+        raise ValueError("out: expected the dataset folder to write, e.g. out=data/xht_sim")
+    if int(cfg.episodes) < 1:
+        raise ValueError(f"episodes: expected >= 1 per task, got {cfg.episodes}")
+    tasks = resolve_tasks(str(cfg.task))
+    out = Path(cfg.out)
+    size = int(cfg.image_size)
+    writer = EpisodeWriter(out, tasks=TASKS, control_dt=CONTROL_DT, views=VIEWS, image_shape=(size, size, 3), layout=builtin_layout())
+    state_path = out / STATE_FILE
+    state = fmt.read_json(state_path, "collection state") if state_path.exists() else {}
+    total = len(tasks) * int(cfg.episodes)
+    done = sum(min(sum(1 for e in _stored(writer) if e["task"] == t and e["setting"] == cfg.setting), int(cfg.episodes)) for t in tasks)
+    with tqdm(total=total, initial=done, desc="episodes", unit="ep", disable=not cfg.progress) as bar:
+        summary = {t: collect_task(cfg, writer, t, state, bar) for t in tasks}
+    ds = finalize_dataset(out, test_fraction=float(cfg.test_fraction), seed=int(cfg.seed))
+    print(f"dataset {out}: {len(ds)} episodes, {ds.num_steps} steps, {ds.bytes_on_disk() / max(ds.num_steps, 1):.0f} bytes/step")
+    for t, st in summary.items():
+        rate = f", {st['steps_per_s']:.0f} expert steps/s" if "steps_per_s" in st else ""
+        print(f"  {t:18s} attempts {st['attempts']}, rejected {st['rejected']}{rate}")
+    print(f"  split {ds.split_id}: {len(ds.split.train)} train / {len(ds.split.test)} test")
