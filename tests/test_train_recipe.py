@@ -41,12 +41,12 @@ def test_tiny_run_losses_fall_and_writes_its_outputs(data_dir, tmp_path):
     loss = [v for _, v in hist["loss"]]
     assert sum(loss[-8:]) / 8 < 0.8 * sum(loss[:8]) / 8
     assert [s for s, _ in hist["eval/loss"]] == [20, 40]
-    for name in ("config.yaml", "loss_curves.png", "policy.safetensors", "checkpoints/last.pt"):
+    for name in ("config.yaml", "loss_curves.png", "policy.safetensors/model.safetensors", "checkpoints/last.pt"):
         assert (tmp_path / name).is_file(), name
     scalars = tmp_path / "csv" / "train-tiny-full" / "scalars"
     for term in ("loss_act_fore", "loss_act_hid", "loss_align", "loss_update", "grad_norm", "lr/policy"):
         assert (scalars / f"{term}.csv").is_file(), term
-    assert ckpt["split_id"] and ckpt["layout"] and ckpt["model_config"]["preset"] == "tiny"
+    assert ckpt["split_id"] and ckpt["layout"] and ckpt["model_config"]["name"] == "tiny"
 
 
 def test_resume_matches_uninterrupted_run(data_dir, tmp_path, monkeypatch):

@@ -79,7 +79,7 @@ def main(cfg: DictConfig) -> None:
     if ctx.is_main:
         save_config(cfg, run_dir)
     resolved = OmegaConf.to_container(cfg, resolve=True)
-    logger = RunLogger(cfg.logger, run_dir, f"train-{policy.cfg.preset}-{policy.cfg.variant}", enabled=ctx.is_main,
+    logger = RunLogger(cfg.logger, run_dir, f"train-{policy.cfg.name}-{policy.cfg.variant}", enabled=ctx.is_main,
                        config=resolved)
     trainer = Trainer(
         LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,

@@ -46,7 +46,7 @@ def train_loader(data_cfg: Mapping[str, Any], dataset: DemoDataset, *, batch_siz
     overrides: dict[str, Any] = {"batch_size": batch_size, "seed": seed}
     if weights is not None:
         overrides["task_weights"] = weights
-    return loader_from_config(data_cfg, split="train", rank=rank, world_size=world_size, **overrides)
+    return loader_from_config(data_cfg, split="train", rank=rank, world_size=world_size, dataset=dataset, **overrides)
 
 
 def batches_from(loader: WindowLoader) -> Callable[[int], Iterator]:

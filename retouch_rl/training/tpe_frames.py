@@ -19,8 +19,7 @@ from tensordict import TensorDict
 
 from retouch_rl.data.dataset import DemoDataset
 from retouch_rl.data.window_sampler import WindowIndex, WindowSampler
-from retouch_rl.data.windows import window_frames
-from retouch_rl.schema import TACTILE_FRAME, Keys
+from retouch_rl.schema import HISTORY, HORIZON, TACTILE_FRAME, Keys
 
 
 class TPEFrameLoader:
@@ -43,20 +42,21 @@ class TPEFrameLoader:
     def frames_per_example(self) -> int:
         return self.history_frames + self.future_frames
 
-    def frame_indices(self, k: int, episodes: Sequence[int], starts: Sequence[int]) -> list[np.ndarray]:
+    def frame_indices(self, k: int, episodes: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        """``(B, history + future)`` stored frame numbers: uniform over each window's 10 observed
+        frames (clamped at the episode start, as the window pads) and its in-episode future frames."""
         rng = np.random.default_rng([self.seed, k, self.rank, 2])
-        out = []
-        for e, t in zip(episodes, starts):
-            idx = window_frames(int(t), self.dataset.episodes[int(e)].length)
-            future = idx["future"][idx["mask"]]
-            out.append(np.concatenate([rng.choice(idx["history"], self.history_frames),
-                                       rng.choice(future, self.future_frames)]))
-        return out
+        b = len(episodes)
+        lengths = np.asarray([self.dataset.episodes[int(e)].length for e in episodes])
+        history = np.maximum(starts[:, None] + rng.integers(1 - HISTORY, 1, size=(b, self.history_frames)), 0)
+        in_episode = np.minimum(HORIZON, lengths - starts)[:, None]  # future frames t..t+n-1 exist
+        future = starts[:, None] + (rng.random((b, self.future_frames)) * in_episode).astype(np.int64)
+        return np.concatenate([history, future], axis=1)
 
     def get_batch(self, k: int) -> TensorDict:
         episodes, starts = self.sampler.index.locate(self.sampler.batch(k))
         frames = np.empty((len(episodes), self.frames_per_example, *TACTILE_FRAME), dtype=np.float32)
-        for i, (e, picks) in enumerate(zip(episodes, self.frame_indices(k, episodes, starts))):
+        for i, (e, picks) in enumerate(zip(episodes, self.frame_indices(k, np.asarray(episodes), np.asarray(starts)))):
             np.take(self.dataset.arrays(int(e))["tactile"], picks, axis=0, out=frames[i])
         x = torch.from_numpy(frames)
         bad = ~torch.isfinite(x.flatten(1)).all(1)
