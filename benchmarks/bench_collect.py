@@ -1,0 +1,61 @@
+"""Expert-collection throughput: env steps/s through the TorchRL collector with 1 and 2 workers.
+
+    python benchmarks/bench_collect.py [--task ButtonPress] [--frames 600] [--image-size 96]
+
+The same collector ``retouch-rl collect`` builds (``Collector`` for 1 worker, ``MultiSyncCollector``
+with one env process per worker otherwise), rendering all three views, playing the scripted
+expert. Steps/s exclude the first batch (process start-up and MuJoCo compile); the start-up time
+is printed apart. Also prints the bytes per stored step at this image size.
+"""
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+
+import torch
+
+from retouch_rl.data.format import step_fields
+from retouch_rl.recipes.collect import make_collector, round_seed
+from retouch_rl.schema import VIEWS
+
+
+def rate(task: str, workers: int, frames: int, image_size: int, per_worker_batch: int) -> tuple[float, float]:
+    from retouch_rl.envs import make_env
+
+    fns = [functools.partial(make_env, task, "standard", render=True, image_size=image_size, seed=round_seed(0, 0, "standard", 0, w), expert_labels=True)
+           for w in range(workers)]
+    t0 = time.perf_counter()
+    collector = make_collector(fns, per_worker_batch)
+    it = iter(collector)
+    next(it)
+    startup = time.perf_counter() - t0
+    t1, done = time.perf_counter(), 0
+    while done < frames:
+        done += next(it).numel()
+    steps_per_s = done / (time.perf_counter() - t1)
+    collector.shutdown()
+    return steps_per_s, startup
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--task", default="ButtonPress")
+    p.add_argument("--frames", type=int, default=600)
+    p.add_argument("--image-size", type=int, default=96)
+    p.add_argument("--batch", type=int, default=100, help="env steps per worker per collector batch")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    rows = [(w, *rate(args.task, w, args.frames, args.image_size, args.batch)) for w in (1, 2)]
+    per_step = sum(4 * (int(torch.tensor(s).prod()) if s else 1) if d == "float32" else int(torch.tensor(s).prod())
+                   for s, d in step_fields(VIEWS, (args.image_size, args.image_size, 3)).values())
+    print(f"{args.task}, {args.image_size} px x {len(VIEWS)} views, scripted expert, {args.frames} steps timed")
+    print(f"{'workers':>8s} {'steps/s':>10s} {'start-up s':>11s}")
+    for w, r, s in rows:
+        print(f"{w:8d} {r:10.1f} {s:11.1f}")
+    print(f"ratio 2 workers / 1 worker: {rows[1][1] / rows[0][1]:.2f}x")
+    print(f"stored bytes per step (arrays only): {per_step}")
+
+
+if __name__ == "__main__":
+    main()
