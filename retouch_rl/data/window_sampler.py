@@ -91,24 +91,24 @@ class WindowSampler:
             )
 
     def _task_pools(self, task_weights) -> tuple[list[np.ndarray], np.ndarray]:
+        """Window pools of the tasks with weight > 0, and each pool's probability."""
         tasks = sorted(set(self.index.tasks.tolist()))
-        if task_weights is None:
+        if task_weights is None or task_weights == "uniform":
             weights = {t: 1.0 for t in tasks}
-            proportional = True
-        elif task_weights == "uniform":
-            weights, proportional = {t: 1.0 for t in tasks}, False
         elif isinstance(task_weights, Mapping):
             unknown = sorted(set(task_weights) - set(tasks))
             if unknown:
                 raise ValueError(f"task_weights: tasks {unknown} have no episodes in this split; tasks present: {tasks}")
-            weights, proportional = {t: float(task_weights.get(t, 0.0)) for t in tasks}, False
+            weights = {t: float(task_weights.get(t, 0.0)) for t in tasks}
         else:
             raise ValueError(f"task_weights: expected None, 'uniform' or a task -> weight mapping, got {task_weights!r}")
         if any(w < 0 for w in weights.values()) or sum(weights.values()) <= 0:
             raise ValueError(f"task_weights: expected non-negative weights with a positive sum, got {weights}")
-        pools = [self.index.task_windows(t) for t in tasks if weights[t] > 0]
-        w = np.asarray([weights[t] * (len(p) if proportional else 1.0) for t, p in zip([t for t in tasks if weights[t] > 0], pools)])
-        return pools, w / w.sum()
+        chosen = [t for t in tasks if weights[t] > 0]
+        pools = [self.index.task_windows(t) for t in chosen]
+        # None: a task's share is its share of the windows, i.e. every window equally likely.
+        p = np.asarray([len(pool) if task_weights is None else weights[t] for t, pool in zip(chosen, pools)], dtype=np.float64)
+        return pools, p / p.sum()
 
     def _epoch_order(self, epoch: int) -> np.ndarray:
         allowed = np.concatenate(self.pools)
@@ -156,7 +156,11 @@ class WindowLoader:
         return self.sampler.batches_per_epoch
 
     def __iter__(self) -> Iterator[TensorDict]:
-        end = None if self.num_batches is None and self.sampler.mode == "random" else self.position + len(self) - (self.position % len(self))
+        """From the current position: forever (random mode without ``num_batches``), else to the
+        end of the current epoch of ``len(self)`` batches."""
+        end = None
+        if self.num_batches is not None or self.sampler.mode == "epoch":
+            end = (self.position // len(self) + 1) * len(self)
         while end is None or self.position < end:
             batch = self.get_batch(self.position)
             self.position += 1

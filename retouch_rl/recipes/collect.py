@@ -31,16 +31,21 @@ STATE_FILE = "collect_state.json"
 STEP_KEYS = (Keys.TACTILE, Keys.PROPRIO, Keys.ACTION)
 
 
-def resolve_tasks(task: str) -> list[str]:
+def resolve_tasks(task: str, setting: str) -> list[str]:
+    """``all`` -> every implemented task offering ``setting``; else the one task, validated."""
     from retouch_rl.envs import SETTINGS, TASKS, registered_tasks
 
     if task == "all":
-        return list(registered_tasks())
+        tasks = [t for t in registered_tasks() if setting in SETTINGS[t]]
+        if not tasks:
+            raise ValueError(f"setting: no implemented task offers {setting!r}; implemented tasks: {list(registered_tasks())}")
+        return tasks
     if task not in TASKS:
         raise ValueError(f"task: unknown task {task!r}; valid: 'all' or one of {list(TASKS)}")
     if task not in registered_tasks():
         raise ValueError(f"task: {task!r} is not implemented yet; implemented tasks: {list(registered_tasks())}")
-    SETTINGS[task]  # noqa: B018  (validates the task's settings exist)
+    if setting not in SETTINGS[task]:
+        raise ValueError(f"setting: {setting!r} is not a setting of {task}; valid: {list(SETTINGS[task])}")
     return [task]
 
 
@@ -148,8 +153,9 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                 break
             if st["attempts"] >= max_attempts:
                 raise RuntimeError(
-                    f"collect: the {task} expert succeeded in {kept} of the last attempts "
-                    f"({st['rejected']} rejected in total); stopped after {st['attempts']} attempts"
+                    f"collect: {task}/{cfg.setting}: stopped after {st['attempts']} expert attempts "
+                    f"({st['rejected']} failed); {have + kept} of {cfg.episodes} episodes stored. "
+                    "Raise max_attempts_factor or fix the expert; rerunning resumes"
                 )
     finally:
         collector.shutdown()
@@ -169,7 +175,7 @@ def main(cfg: DictConfig) -> None:
         raise ValueError("out: expected the dataset folder to write, e.g. out=data/xht_sim")
     if int(cfg.episodes) < 1:
         raise ValueError(f"episodes: expected >= 1 per task, got {cfg.episodes}")
-    tasks = resolve_tasks(str(cfg.task))
+    tasks = resolve_tasks(str(cfg.task), str(cfg.setting))
     out = Path(cfg.out)
     size = int(cfg.image_size)
     writer = EpisodeWriter(out, tasks=TASKS, control_dt=CONTROL_DT, views=VIEWS, image_shape=(size, size, 3), layout=builtin_layout())
