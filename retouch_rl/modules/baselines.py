@@ -40,7 +40,7 @@ class TaxelNormalization(nn.Module):
 
 
 class FlatTactileEncoder(TactilePatchEncoder):
-    """``no_tpe``: ``frame_tokens`` is an MLP on the flattened frame; pooling over time is the TPE's.
+    """``no_tpe``: the per-frame tokens come from an MLP on the flattened frame; pooling over time is the TPE's.
 
     Same shapes as the TPE: ``(B, T, F, N, 3) -> (B, T, F, D)``, so the rest of the model is unchanged.
     """
@@ -52,8 +52,8 @@ class FlatTactileEncoder(TactilePatchEncoder):
         f, n, c = self.frame_shape
         self.flat_mlp = nn.Sequential(nn.Linear(f * n * c, hidden), nn.SiLU(), nn.Linear(hidden, f * cfg.dim))
 
-    def frame_tokens(self, x: torch.Tensor, name: str = Keys.TACTILE) -> torch.Tensor:
-        check_tensor(name, x, self.frame_shape)
+    def _tokens(self, x: torch.Tensor) -> torch.Tensor:
+        """The TPE's per-frame hook (inputs already checked): ``(..., F, N, 3) -> (..., F, D)``."""
         lead = x.shape[:-3]
         z = self.flat_mlp(self.normalize(x).flatten(-3))  # (..., F*N*3) -> (..., F*D)
         return self.norm(z.view(*lead, self.layout.num_fingers, self.cfg.dim))

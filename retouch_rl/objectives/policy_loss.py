@@ -12,7 +12,8 @@
 - ``loss_aux_force`` (``tactile_vla`` only): 0.2 x MSE of the auxiliary force queries.
 
 Every ``loss_*`` entry is already weighted: the total loss is their sum. ``align_cosine`` is a
-detached diagnostic. ``Keys.ACTION_MASK`` removes padded steps from every action term.
+detached diagnostic. ``Keys.ACTION_MASK`` removes padded steps from every action term, and padded inputs are replaced by
+the last valid command (``hold_last_valid``), so padding values never reach the model.
 """
 from __future__ import annotations
 
@@ -37,6 +38,17 @@ def cosine_distance(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor
         return d.mean()
     m = mask.to(d.dtype)
     return (d * m).sum() / m.sum().clamp_min(1.0)
+
+
+def hold_last_valid(actions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Replace padded steps by the last valid command: ``(B, 16, 18), (B, 16) -> (B, 16, 18)``.
+
+    Padded steps are never supervised, but they are part of ``x_t`` and the action tokens attend
+    to each other; holding the last command keeps whatever the pipeline padded with out of the model.
+    """
+    steps = torch.arange(mask.shape[1], device=mask.device).expand_as(mask)
+    last = torch.cummax(torch.where(mask, steps, torch.zeros_like(steps)), dim=1).values
+    return actions.gather(1, last[..., None].expand_as(actions))
 
 
 class ReTouchLoss(LossModule):
@@ -78,8 +90,8 @@ class ReTouchLoss(LossModule):
     def forward(self, td: TensorDict) -> TensorDict:
         p, cfg, sw = self.policy, self.policy.cfg, self.policy.cfg.switches
         batch, dev = td.batch_size[0], p.action_mean.device
-        actions = p.normalize_actions(self._get(td, "action_chunk", (HORIZON, STATE_DIM)))
         mask = self._get(td, "action_mask", (HORIZON,)).bool()
+        actions = p.normalize_actions(hold_last_valid(self._get(td, "action_chunk", (HORIZON, STATE_DIM)), mask))
         state = p.normalize_state(self._get(td, "proprio", (STATE_DIM,)))
         window = self._get(td, "tactile_window", (10, *TACTILE_FRAME)) if p.uses_tactile else None
         context = p.encode_context(td)
