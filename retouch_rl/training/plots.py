@@ -75,11 +75,11 @@ def plot_patch_reconstruction(
     truth, predicted = truth.detach().float().cpu(), predicted.detach().float().cpu()
     top = float(max(truth.max(), predicted.max(), 1e-6)) * 1.1
     fig, axes = plt.subplots(1, f, figsize=(2.6 * f, 2.8), sharey=True)
-    x = torch.arange(p).float()
+    x = list(range(p))
     for i, ax in enumerate(axes):
-        ax.bar(x - 0.2, truth[i], width=0.4, label="ground truth", color="#4c72b0")
-        ax.bar(x + 0.2, predicted[i], width=0.4, label="predicted", color="#dd8452")
-        ax.set_xticks(x.tolist(), list(patches), rotation=45, fontsize=8)
+        ax.bar([v - 0.2 for v in x], truth[i].tolist(), width=0.4, label="ground truth", color="#4c72b0")
+        ax.bar([v + 0.2 for v in x], predicted[i].tolist(), width=0.4, label="predicted", color="#dd8452")
+        ax.set_xticks(x, list(patches), rotation=45, fontsize=8)
         ax.set_title(fingers[i], fontsize=10)
         ax.set_ylim(0, top)
     axes[0].set_ylabel("|mean force| (normalized)")

@@ -1,0 +1,111 @@
+"""`retouch-rl pretrain_tpe` on a tiny generated dataset: the sampled frames, falling losses and
+improving held-out diagnostics, the exported encoder feeding stage 2, and resume."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+
+from retouch_rl.data.dataset import DemoDataset
+from retouch_rl.data.synthetic import write_synthetic_dataset
+from retouch_rl.recipes import pretrain_tpe, train
+from retouch_rl.schema import HISTORY, HORIZON, Keys
+from retouch_rl.training.tpe_frames import TPEFrameLoader
+from retouch_rl.training.trainer import Trainer
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    write_synthetic_dataset(root, num_episodes=10, min_length=6, max_length=40, image_size=32, seed=1)
+    return root
+
+
+def config(name, data_dir, out_dir, *overrides):
+    with initialize_config_module("retouch_rl.configs", version_base="1.3"):
+        return compose(name, overrides=[
+            "model=tiny", "optim=tiny", "logger=csv", f"data.dir={data_dir}", f"out_dir={out_dir}", "device=cpu",
+            "log_every=1", "eval_batches=2", "progress=false", *overrides])
+
+
+def test_examples_are_two_history_and_two_future_frames_of_their_window(data_dir):
+    ds = DemoDataset(data_dir)
+    loader = TPEFrameLoader(ds, "train", batch_size=64, seed=3)
+    for k in range(3):
+        batch = loader.get_batch(k)
+        episodes, starts = loader.sampler.index.locate(loader.sampler.batch(k))
+        picks = loader.frame_indices(k, episodes, starts)
+        assert batch[Keys.TACTILE].shape == (64, 4, 5, 120, 3)
+        for i, (e, t) in enumerate(zip(episodes, starts)):
+            length = ds.episodes[int(e)].length
+            assert all(max(0, t - HISTORY + 1) <= j <= t for j in picks[i, :2])
+            assert all(t <= j <= min(t + HORIZON - 1, length - 1) for j in picks[i, 2:])
+            stored = np.asarray(ds.arrays(int(e))["tactile"])[picks[i]]
+            assert np.array_equal(batch[Keys.TACTILE][i].numpy(), stored)
+        assert torch.equal(batch[Keys.TACTILE], loader.get_batch(k)[Keys.TACTILE])  # pure in (seed, k)
+
+
+def test_ranks_draw_disjoint_shards_of_the_global_batch(data_dir):
+    ds = DemoDataset(data_dir)
+    whole = TPEFrameLoader(ds, batch_size=8, seed=0, world_size=1).sampler
+    shards = [TPEFrameLoader(ds, batch_size=4, seed=0, rank=r, world_size=2).sampler for r in (0, 1)]
+    sampler_whole = type(whole)(whole.index, batch_size=8, seed=0)
+    assert np.array_equal(np.concatenate([s.batch(5) for s in shards]), sampler_whole.batch(5))
+
+
+def test_tiny_pretraining_improves_and_its_encoder_starts_stage_two(data_dir, tmp_path):
+    run = tmp_path / "stage1"
+    pretrain_tpe.main(config("pretrain_tpe", data_dir, run, "steps=60", "batch_size=16", "ckpt_every=30",
+                             "eval_every=30"))
+    ckpt = torch.load(run / "checkpoints" / "final.pt", weights_only=True)
+    hist = {k: [v for _, v in t.tolist()] for k, t in ckpt["history"].items()}
+    for term in ("loss", "loss_force", "loss_distribution", "loss_contact"):
+        assert np.mean(hist[term][-10:]) < np.mean(hist[term][:10]), term
+    diag = json.loads((run / "diagnostics.json").read_text())
+    assert set(diag) >= {"contact_f1", "patch_distribution_kl", "active_force_l2", "active_force_cosine",
+                         "inactive_force_magnitude", "force_strength_pearson"}
+    assert len(hist["diag/contact_f1"]) == 2  # every eval_every steps and at the end
+    for name in ("encoder.safetensors", "loss_curves.png", "patch_reconstruction.png", "config.yaml"):
+        assert (run / name).is_file(), name
+    # stage 2 from these weights: both experts' encoders start equal to the exported one
+    train.main(config("train", data_dir, tmp_path / "stage2", f"tpe_init={run / 'encoder.safetensors'}",
+                      "steps=2", "batch_size=2", "ckpt_every=2", "freeze_tpe_steps=2", "eval_batches=1"))
+    policy = torch.load(tmp_path / "stage2" / "checkpoints" / "final.pt", weights_only=True)["model"]
+    for k, v in ckpt["model"].items():
+        if k.startswith("encoder.") and "taxel_" not in k:
+            for expert in ("fae", "hae"):
+                assert torch.equal(policy[f"{expert}.tactile.{k[8:]}"], v), (expert, k)
+
+
+def test_single_head_variant_trains(data_dir, tmp_path):
+    pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path, "pretrain_tpe_loss=single_head", "steps=3",
+                             "batch_size=4", "ckpt_every=3", "eval_every=0"))
+    diag = json.loads((tmp_path / "diagnostics.json").read_text())
+    assert diag["heads"] == "single_head" and 0.0 <= diag["contact_f1"] <= 1.0
+
+
+def test_pretraining_resume_matches_uninterrupted_run(data_dir, tmp_path, monkeypatch):
+    args = ("steps=6", "batch_size=4", "ckpt_every=3", "eval_every=3")
+    pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path / "full", *args))
+    step = Trainer.train_step
+
+    def killed_at_4(self):
+        if self.step == 4:
+            raise KeyboardInterrupt("killed")
+        return step(self)
+
+    monkeypatch.setattr(Trainer, "train_step", killed_at_4)
+    with pytest.raises(KeyboardInterrupt):
+        pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path / "part", *args))
+    monkeypatch.setattr(Trainer, "train_step", step)
+    pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path / "part", *args, "resume=true"))
+    a, b = (torch.load(tmp_path / r / "checkpoints" / "final.pt", weights_only=True) for r in ("full", "part"))
+    drop = lambda h: {k: v for k, v in h.items() if not k.startswith("time/")}  # noqa: E731
+    assert drop(a["history"]).keys() == drop(b["history"]).keys()
+    for k, v in drop(a["history"]).items():
+        assert torch.equal(v, b["history"][k]), k
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), k
