@@ -87,3 +87,18 @@ def test_png_decoder_reads_other_encoders_files(tmp_path):
     img[:, :15] = 100  # flat areas make libpng choose the predictive row filters
     mimage.imsave(tmp_path / "x.png", img)  # RGBA, filtered rows
     assert (decode_png((tmp_path / "x.png").read_bytes()) == img).all()
+
+
+def test_video_export_round_trips_losslessly(exported, tmp_path):
+    ds, _ = exported
+    out = export_lerobot(ds, tmp_path / "lerobot_video", video=True, data_files_size_in_mb=0.05)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["features"]["observation.images.front"]["dtype"] == "video"
+    files = sorted((out / "videos" / "observation.images.front").rglob("*.mp4"))
+    assert files and files[0].relative_to(out).as_posix() == "videos/observation.images.front/chunk-000/file-000.mp4"
+    rows = read_lerobot_episodes(out)
+    assert {"videos/observation.images.front/from_timestamp", "videos/observation.images.front/to_timestamp"} <= set(rows[0])
+    back = import_lerobot(out, tmp_path / "back")
+    for e in range(len(ds)):
+        for v in ds.meta.views:
+            assert (np.asarray(back.arrays(e)[f"images/{v}"]) == np.asarray(ds.arrays(e)[f"images/{v}"])).all(), (e, v)

@@ -11,9 +11,12 @@ Layout written (and read)::
 Features: ``observation.images.<view>`` (dtype ``image``: PNG bytes in a ``{bytes, path}`` struct,
 lossless), ``observation.state`` (18), ``observation.tactile`` (5, 120, 3, its own feature),
 ``action`` (18), ``score``, and LeRobot's ``timestamp``/``frame_index``/``episode_index``/``index``/
-``task_index``. retouch-rl's own metadata (task names, layout, split, per-episode score/success)
-rides along in ``info.json["retouch_rl"]`` and ``retouch_rl/*`` episode columns; a dataset without
-them (a real recording) imports with defaults. ``video`` image features are not decoded here.
+``task_index``. With ``video=True`` the views are ``video`` features instead: one MP4 per view and
+data file under ``videos/<key>/chunk-XXX/file-YYY.mp4``, episodes back to back, located by the
+``videos/<key>/*`` episode columns (lossless H.264 RGB; import decodes whatever ffmpeg reads).
+retouch-rl's own metadata (task names, layout, split, per-episode score/success) rides along in
+``info.json["retouch_rl"]`` and ``retouch_rl/*`` episode columns; a dataset without them (a real
+recording) imports with defaults.
 """
 from __future__ import annotations
 
@@ -33,6 +36,7 @@ from .dataset import DemoDataset, finalize_dataset
 from .episode_writer import EpisodeWriter
 from .png import decode_png, encode_png
 from .split import Split
+from .video import PIX_FMT, VideoCursor, VideoWriter
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -44,11 +48,16 @@ JOINTS = [f"arm_{i}" for i in range(6)] + [f"hand_{i}" for i in range(12)]
 _IMAGE_TYPE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 
 
-def _features(ds: DemoDataset) -> dict:
+def _features(ds: DemoDataset, video: bool) -> dict:
     h, w, c = ds.meta.image_shape
     scalar = lambda dtype: {"dtype": dtype, "shape": [1], "names": None}  # noqa: E731
+    image = {"dtype": "image", "shape": [h, w, c], "names": ["height", "width", "channels"]}
+    if video:
+        image = {**image, "dtype": "video", "info": {
+            "video.fps": ds.meta.fps, "video.height": h, "video.width": w, "video.channels": c, "video.codec": "h264",
+            "video.pix_fmt": PIX_FMT, "video.is_depth_map": False, "has_audio": False}}
     return {
-        **{IMAGE_PREFIX + v: {"dtype": "image", "shape": [h, w, c], "names": ["height", "width", "channels"]} for v in ds.meta.views},
+        **{IMAGE_PREFIX + v: image for v in ds.meta.views},
         STATE: {"dtype": "float32", "shape": [STATE_DIM], "names": JOINTS},
         TACTILE: {"dtype": "float32", "shape": list(TACTILE_FRAME), "names": ["finger", "taxel", "axis"]},
         ACTION: {"dtype": "float32", "shape": [STATE_DIM], "names": JOINTS},
@@ -84,10 +93,12 @@ def _task_texts(ds: DemoDataset) -> list[str]:
     return [ds.meta.instruction(t) for t in ds.meta.tasks]
 
 
-def _episode_table(ds: DemoDataset, e: int, start_index: int) -> pa.Table:
+def _episode_table(ds: DemoDataset, e: int, start_index: int, video: bool) -> pa.Table:
     ep, a = ds.episodes[e], ds.arrays(e)
     n = ep.length
-    cols = {IMAGE_PREFIX + v: pa.array([{"bytes": encode_png(np.asarray(img)), "path": None} for img in a[fmt.image_field(v)]], _IMAGE_TYPE) for v in ds.meta.views}
+    cols = {}
+    if not video:  # video frames live in videos/, not in the parquet rows
+        cols = {IMAGE_PREFIX + v: pa.array([{"bytes": encode_png(np.asarray(img)), "path": None} for img in a[fmt.image_field(v)]], _IMAGE_TYPE) for v in ds.meta.views}
     cols.update(
         {
             STATE: _fixed_list(np.asarray(a["proprio"])),
@@ -136,8 +147,20 @@ class _Moments:
         return {"mean": np.atleast_1d(mean).tolist(), "std": np.atleast_1d(std).tolist(), "min": np.atleast_1d(self.lo).tolist(), "max": np.atleast_1d(self.hi).tolist(), "count": [self.n]}
 
 
-def export_lerobot(dataset: DemoDataset | str | Path, out: str | Path, *, data_files_size_in_mb: float = 100, chunks_size: int = 1000, robot_type: str = "retouch_sim_hand") -> Path:
-    """Write ``dataset`` as a LeRobot v3.0 folder at ``out`` (which must not exist yet)."""
+def export_lerobot(
+    dataset: DemoDataset | str | Path,
+    out: str | Path,
+    *,
+    video: bool = False,
+    data_files_size_in_mb: float = 100,
+    chunks_size: int = 1000,
+    robot_type: str = "retouch_sim_hand",
+) -> Path:
+    """Write ``dataset`` as a LeRobot v3.0 folder at ``out`` (which must not exist yet).
+
+    ``video=False``: images as lossless PNG ``image`` features in the parquet rows; ``video=True``:
+    one lossless MP4 per view and data file under ``videos/`` (LeRobot's usual ``video`` features).
+    """
     ds = dataset if isinstance(dataset, DemoDataset) else DemoDataset(dataset)
     out = Path(out)
     if out.exists() and any(out.iterdir()):
@@ -145,20 +168,35 @@ def export_lerobot(dataset: DemoDataset | str | Path, out: str | Path, *, data_f
     (out / "meta").mkdir(parents=True, exist_ok=True)
     moments = {k: _Moments() for k in (STATE, TACTILE, ACTION)}
     episodes, writer, chunk, file, written, index = [], None, 0, 0, 0, 0
+    videos: dict[str, VideoWriter] = {}
+    h, w, _ = ds.meta.image_shape
     limit = data_files_size_in_mb * 1024 * 1024
     for e in range(len(ds)):
-        table = _episode_table(ds, e, index)
-        if writer is not None and written + table.nbytes > limit:
+        table = _episode_table(ds, e, index, video)
+        frame_bytes = ds.episodes[e].length * h * w * 3 * len(ds.meta.views) if video else 0
+        if writer is not None and written + table.nbytes + frame_bytes > limit:
             writer.close()
-            writer, written = None, 0
+            for vw in videos.values():
+                vw.close()
+            writer, written, videos = None, 0, {}
             file += 1
             chunk, file = (chunk + 1, 0) if file >= chunks_size else (chunk, file)
         if writer is None:
             path = out / DATA_PATH.format(chunk_index=chunk, file_index=file)
             path.parent.mkdir(parents=True, exist_ok=True)
             writer = pq.ParquetWriter(path, table.schema)
+            if video:
+                videos = {v: VideoWriter(out / VIDEO_PATH.format(video_key=IMAGE_PREFIX + v, chunk_index=chunk, file_index=file), h, w, ds.meta.fps)
+                          for v in ds.meta.views}
         writer.write_table(table)
-        written += table.nbytes
+        written += table.nbytes + frame_bytes
+        video_cols = {}
+        for v, vw in videos.items():
+            key = IMAGE_PREFIX + v
+            start = vw.frames / ds.meta.fps
+            vw.append(np.asarray(ds.arrays(e)[fmt.image_field(v)]))
+            video_cols.update({f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
+                               f"videos/{key}/from_timestamp": start, f"videos/{key}/to_timestamp": vw.frames / ds.meta.fps})
         a = ds.arrays(e)
         moments[STATE].add(np.asarray(a["proprio"]))
         moments[ACTION].add(np.asarray(a["action"]))
@@ -180,11 +218,14 @@ def export_lerobot(dataset: DemoDataset | str | Path, out: str | Path, *, data_f
                 "retouch_rl/score": ep.score,
                 "retouch_rl/success": ep.success,
                 "retouch_rl/seed": -1 if ep.seed is None else int(ep.seed),
+                **video_cols,
             }
         )
         index += ep.length
     if writer is not None:
         writer.close()
+    for vw in videos.values():
+        vw.close()
     ep_path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
     ep_path.parent.mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pylist(episodes), ep_path)
@@ -202,7 +243,7 @@ def export_lerobot(dataset: DemoDataset | str | Path, out: str | Path, *, data_f
         "splits": {"train": f"0:{len(ds)}"},
         "data_path": DATA_PATH,
         "video_path": VIDEO_PATH,
-        "features": _features(ds),
+        "features": _features(ds, video),
         "retouch_rl": {
             "schema_version": SCHEMA_VERSION,
             "tasks": list(ds.meta.tasks),
@@ -266,12 +307,12 @@ def import_lerobot(
     views = list(views) if views is not None else extra.get("views", [k[len(IMAGE_PREFIX):] for k in image_keys])
     for v in views:
         f = feats.get(IMAGE_PREFIX + v)
-        if f is None or f.get("dtype") != "image":
-            raise ValueError(f"{info_path}: feature {IMAGE_PREFIX + v!r} must exist with dtype 'image' (got {None if f is None else f.get('dtype')!r}); video features are not decoded")
+        if f is None or f.get("dtype") not in ("image", "video"):
+            raise ValueError(f"{info_path}: feature {IMAGE_PREFIX + v!r} must exist with dtype 'image' or 'video' (got {None if f is None else f.get('dtype')!r})")
     texts = read_lerobot_tasks(src)
     name_of = dict(task_names or {}) or {extra["instructions"].get(t, t): t for t in extra.get("tasks", [])} or {t: t for t in texts.values()}
     tasks = list(extra.get("tasks") or [name_of.get(texts[i], texts[i]) for i in sorted(texts)])
-    shape = feats[IMAGE_PREFIX + views[0]]["shape"] if views else [1, 1, 3]
+    shape = [*_height_width(feats[IMAGE_PREFIX + views[0]]), 3] if views else [1, 1, 3]
     writer = EpisodeWriter(
         dst,
         tasks=tasks,
@@ -284,6 +325,7 @@ def import_lerobot(
     if writer.num_episodes():
         raise ValueError(f"{dst}: import target already holds {writer.num_episodes()} episodes")
     tables: dict[Path, pa.Table] = {}
+    cursors: dict[str, VideoCursor] = {}
     for row in read_lerobot_episodes(src):
         path = src / info.get("data_path", DATA_PATH).format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
         if path not in tables:
@@ -303,8 +345,11 @@ def import_lerobot(
         if SCORE in frames.column_names:
             steps["score"] = frames[SCORE].to_numpy().astype(np.float32)
         for v in views:
-            imgs = frames[IMAGE_PREFIX + v].to_pylist()
-            steps[f"images/{v}"] = np.stack([decode_png(im["bytes"], f"{path}:{IMAGE_PREFIX + v}") for im in imgs])
+            key = IMAGE_PREFIX + v
+            if feats[key]["dtype"] == "video":
+                steps[f"images/{v}"] = _video_frames(src, info, row, key, cursors)
+            else:
+                steps[f"images/{v}"] = np.stack([decode_png(im["bytes"], f"{path}:{key}") for im in frames[key].to_pylist()])
         task = row.get("retouch_rl/task") or name_of.get(texts[int(frames["task_index"][0].as_py())], texts[int(frames["task_index"][0].as_py())])
         seed = row.get("retouch_rl/seed", -1)
         writer.write(
@@ -322,6 +367,25 @@ def import_lerobot(
         ds.stats  # computed on the imported train split and cached
         return DemoDataset(dst)
     return finalize_dataset(dst)
+
+
+def _height_width(feature: dict) -> tuple[int, int]:
+    """(H, W) of an image/video feature whose shape is (H, W, C) or, by its names, (C, H, W)."""
+    shape, names = list(feature["shape"]), list(feature.get("names") or [])
+    if names and names[0].startswith("channel"):
+        return int(shape[1]), int(shape[2])
+    return int(shape[0]), int(shape[1])
+
+
+def _video_frames(src: Path, info: dict, row: dict, key: str, cursors: dict[str, VideoCursor]) -> np.ndarray:
+    """The episode's frames of video feature ``key`` (episodes lie back to back in each file)."""
+    path = src / info.get("video_path", VIDEO_PATH).format(
+        video_key=key, chunk_index=int(row[f"videos/{key}/chunk_index"]), file_index=int(row[f"videos/{key}/file_index"])
+    )
+    if key not in cursors or cursors[key].path != path:
+        cursors[key] = VideoCursor(path)
+    start = int(round(float(row[f"videos/{key}/from_timestamp"]) * float(info["fps"])))
+    return cursors[key].read(start, int(row["length"]))
 
 
 def _check_feature(feats: dict, key: str, shape: Sequence[int], path: Path) -> None:
