@@ -92,3 +92,27 @@ def test_two_cpu_ranks_end_with_identical_weights(tmp_path):
     # only rank 0 wrote checkpoints and logs
     ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert ckpts == ["final.pt", "last.pt"]
+
+
+def test_torchrun_two_cpu_ranks_train_recipe(tmp_path):
+    """`torchrun --nproc_per_node=2 --no-python retouch-rl train ...` with gloo on loopback."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from retouch_rl.data.synthetic import write_synthetic_dataset
+
+    write_synthetic_dataset(tmp_path / "demos", num_episodes=6, min_length=10, max_length=20, image_size=32)
+    cli = Path(sys.executable).parent / "retouch-rl"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "--no-python",
+           str(cli), "train", "model=tiny", "optim=tiny", "logger=csv", f"data.dir={tmp_path / 'demos'}",
+           f"out_dir={tmp_path / 'run'}", "device=cpu", "steps=3", "batch_size=2", "log_every=1", "ckpt_every=3",
+           "check_ranks_every=1", "eval_batches=1", "progress=false"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "final.pt", weights_only=True)
+    spread = ckpt["history"]["ddp/weights_spread"]
+    assert spread[:, 0].tolist() == [1.0, 2.0, 3.0] and spread[:, 1].abs().max() == 0.0
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["final.pt", "last.pt"]
+    assert ckpt["history"]["time/samples_per_s"].shape == (3, 2)  # rank 0 logged each step once
