@@ -47,11 +47,11 @@ def hand_palm_down(pitch: float, yaw: float = 0.0) -> np.ndarray:
 
 def hand_side(yaw: float = 0.0) -> np.ndarray:
     """Hand rotation for a side power grasp: fingers horizontal along +x turned by ``yaw``, finger
-    row vertical (index on top), palm facing the object sideways (+y side of the hand is up)."""
+    row vertical (index and thumb on top), palm facing +y (turned by ``yaw``)."""
     c, s = np.cos(yaw), np.sin(yaw)
     rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    # hand z (fingers) -> +x, hand y (toward index) -> +z, hand x (palm normal) = y cross z -> -y
-    return rz @ np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    # columns: hand x (palm normal) -> +y, hand y (toward the index) -> +z, hand z (fingers) -> +x
+    return rz @ np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 def step_toward(current: np.ndarray, goal: np.ndarray, max_step: float) -> np.ndarray:
@@ -67,6 +67,27 @@ def reach(sim, site: int, pos: np.ndarray, hand: np.ndarray, mat: np.ndarray | N
     q = sim.data.qpos[sim.qpos_adr].astype(np.float64)
     q[N_ARM:] = hand
     return sim.ik.solve(q, site, np.asarray(pos, dtype=np.float64), mat)
+
+
+def rotate_toward(current: np.ndarray, goal: np.ndarray, max_angle: float) -> np.ndarray:
+    """Rotation matrix ``current`` turned toward ``goal`` by at most ``max_angle`` rad."""
+    import mujoco
+
+    q_cur, q_goal = np.zeros(4), np.zeros(4)
+    mujoco.mju_mat2Quat(q_cur, np.ascontiguousarray(current).reshape(9))
+    mujoco.mju_mat2Quat(q_goal, np.ascontiguousarray(goal).reshape(9))
+    if q_cur @ q_goal < 0:
+        q_goal = -q_goal
+    angle = 2 * np.arccos(np.clip(abs(q_cur @ q_goal), -1.0, 1.0))
+    if angle <= max_angle:
+        return np.asarray(goal, dtype=np.float64)
+    t = max_angle / angle
+    # slerp
+    omega = angle / 2
+    q = (np.sin((1 - t) * omega) * q_cur + np.sin(t * omega) * q_goal) / np.sin(omega)
+    m = np.zeros(9)
+    mujoco.mju_quat2Mat(m, q / np.linalg.norm(q))
+    return m.reshape(3, 3)
 
 
 def blend(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:

@@ -68,6 +68,7 @@ BASE_H, UPPER, FORE, WRIST1, WRIST2 = 0.08, 0.42, 0.39, 0.08, 0.06
 PALM_HALF = (0.012, 0.042, 0.045)
 PALM_CENTER_Z = 0.075
 PALM_TOP = PALM_CENTER_Z + PALM_HALF[2]
+HEEL_HALF = (0.011, 0.04, 0.0135)
 FINGER_Y = {"index": 0.0315, "middle": 0.0105, "ring": -0.0105, "little": -0.0315}
 PROXIMAL = {"thumb": 0.040, "index": 0.045, "middle": 0.048, "ring": 0.045, "little": 0.038}
 DISTAL = 0.020  # distal phalanx length before the pad
@@ -165,8 +166,13 @@ def _add_hand(spec: mujoco.MjSpec, hand, cfg: SimConfig) -> None:
               pos=[0, 0, PALM_CENTER_Z], mass=0.4)
     hand.geoms[-1].rgba = list(HAND_RGBA)
     hand.add_site(name="palm_center", pos=[PALM_HALF[0], 0, PALM_CENTER_Z], size=[0.003, 0, 0], group=5)
-    # Where a power grasp holds an object: in front of the palm, below the finger bases.
-    hand.add_site(name="grasp_center", pos=[PALM_HALF[0] + 0.03, 0, PALM_TOP - 0.005], size=[0.003, 0, 0], group=5)
+    # The heel of the palm: a pad near the wrist, standing out on the palmar side, so a power grasp
+    # cradles an object between palm, heel and the curled fingers (which push it wrist-ward).
+    _arm_geom(hand, cfg, name="palm_heel", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(HEEL_HALF),
+              pos=[PALM_HALF[0] + HEEL_HALF[0], 0, PALM_CENTER_Z - PALM_HALF[2] + HEEL_HALF[2]], mass=0.05)
+    hand.geoms[-1].rgba = list(HAND_RGBA)
+    # Where a power grasp holds a 3 cm-radius object: in front of the palm, between heel and fingers.
+    hand.add_site(name="grasp_center", pos=[PALM_HALF[0] + 0.03, 0, PALM_TOP - 0.03], size=[0.003, 0, 0], group=5)
     for finger, y in FINGER_Y.items():
         mount = hand.add_body(name=f"{finger}_mount", pos=[0, y, PALM_TOP])
         joints = tuple(j for j in HAND_JOINTS if j.startswith(finger))

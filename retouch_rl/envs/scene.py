@@ -24,7 +24,7 @@ def build_spec(task: Task, cfg: SimConfig) -> mujoco.MjSpec:
     spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
     world = spec.worldbody
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.05], pos=[0, 0, -0.75],
-                   rgba=[0.35, 0.37, 0.4, 1], contype=0, conaffinity=0)
+                   rgba=[0.35, 0.37, 0.4, 1], contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY)
     table = world.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(TABLE_HALF),
                            pos=list(TABLE_CENTER), rgba=[0.62, 0.52, 0.42, 1])
     set_contact(table, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=3)
