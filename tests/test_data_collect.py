@@ -91,3 +91,12 @@ def test_resume_after_a_kill_mid_collection(tmp_path):
     runs = {e.seed for e in ds.episodes}
     assert len(runs) == 2  # episodes from the killed run and from the resumed run, each with its own seed
     assert json.loads((out / "collect_state.json").read_text())[f"{TASK}/standard"]["runs"] == 2
+
+
+def test_two_workers_collect_through_multisync(tmp_path):
+    from retouch_rl.recipes import collect
+
+    collect.main(collect_cfg(tmp_path / "d", 2, num_workers=2, frames_per_batch=40))
+    ds = DemoDataset(tmp_path / "d")
+    ds.verify()
+    assert len(ds) == 2 and all(e.success for e in ds.episodes)
