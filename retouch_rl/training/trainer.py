@@ -131,6 +131,7 @@ class Trainer:
             "rng": capture_rng(self.generators),
             "step": self.step,
             "batches": self.batches,
+            "world_size": self.ctx.world_size,
             "history": self.logger.history.state_dict(),
             "extra": self.extra_state() if self.extra_state else {},
             **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")},
@@ -144,6 +145,10 @@ class Trainer:
     def resume(self, path: str | Path | None = None) -> None:
         """Restore everything from ``path`` (default: this run's ``last.pt``)."""
         ckpt = load_checkpoint(path or self.last_path, **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")})
+        if ckpt.get("world_size", 1) != self.ctx.world_size:
+            # each rank's shard and noise stream depend on the world size: the run would not continue
+            raise ValueError(f"resume: checkpoint written with world_size {ckpt.get('world_size')}, "
+                             f"this run has {self.ctx.world_size}; resume with the same number of ranks")
         self.model.load_state_dict(ckpt["model"])
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
