@@ -6,14 +6,17 @@ module ``retouch_rl/recipes/foo_bar.py``, whose docstring's first line is its he
 ``foo_bar.yaml`` in the config module ``retouch_rl.configs`` (the repository's ``configs/``).
 
 Overrides are checked with Hydra's compose API before the run, so an unknown recipe or a bad
-override is one line on stderr and exit status 2. The run itself goes through ``hydra.main``, so
+override is one line on stderr and exit status 2, and so is a ``ValueError`` raised by the recipe
+(the project's convention for bad input). The run itself goes through ``hydra.main``, so
 ``-m``/``--multirun`` sweeps and Hydra's flags (``--cfg job``, ...) work; run folders go under
 ``runs/`` in the working directory.
 """
 from __future__ import annotations
 
 import ast
+import functools
 import importlib
+import os
 import sys
 from importlib import resources
 from typing import Sequence
@@ -129,6 +132,26 @@ def _run_dir_overrides(recipe: str, overrides: list[str]) -> list[str]:
     return extra
 
 
+def _one_line_value_errors(recipe_main, name: str):
+    """Bad input raises ``ValueError`` by project convention: report it in one line, exit status 2.
+
+    ``SystemExit`` passes through Hydra's job runner untouched. ``HYDRA_FULL_ERROR=1`` keeps the
+    traceback instead.
+    """
+
+    @functools.wraps(recipe_main)  # Hydra reads the recipe's module through __wrapped__
+    def run(cfg):
+        try:
+            return recipe_main(cfg)
+        except ValueError as err:
+            if os.environ.get("HYDRA_FULL_ERROR") == "1":
+                raise
+            print(f"retouch-rl {name}: {' '.join(str(err).split())}", file=sys.stderr)
+            raise SystemExit(EXIT_USAGE) from None
+
+    return run
+
+
 def run_recipe(name: str, args: Sequence[str]) -> None:
     """Validate, then run recipe ``name`` through ``hydra.main`` with ``args`` as its command line."""
     import hydra
@@ -143,7 +166,9 @@ def run_recipe(name: str, args: Sequence[str]) -> None:
     recipe = importlib.import_module(f"{RECIPE_PACKAGE}.{module_name}")
     if not callable(getattr(recipe, "main", None)):
         raise UsageError(f"recipe {name!r} defines no main(cfg)")
-    task = hydra.main(config_path=f"pkg://{CONFIG_MODULE}", config_name=module_name, version_base="1.3")(recipe.main)
+    task = hydra.main(config_path=f"pkg://{CONFIG_MODULE}", config_name=module_name, version_base="1.3")(
+        _one_line_value_errors(recipe.main, name)
+    )
     saved = sys.argv
     sys.argv = [f"retouch-rl {module_name.replace('_', '-')}", *flags, *_run_dir_overrides(module_name, overrides), *overrides]
     try:
@@ -163,6 +188,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as err:
         print(f"retouch-rl: {err}", file=sys.stderr)
         return EXIT_USAGE
+    except SystemExit as done:  # Hydra exits 1 after a recipe's traceback; ours exit 2
+        return done.code if isinstance(done.code, int) else (0 if done.code is None else 1)
     return 0
 
 

@@ -119,3 +119,9 @@ def test_console_script_exits_2_with_one_stderr_line(in_tmp):
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
     ok = subprocess.run([str(SCRIPT), "layout_info", "--cfg", "job"], capture_output=True, text=True, cwd=in_tmp)
     assert ok.returncode == 0 and "layout: retouch_sim_hand" in ok.stdout
+
+
+def test_a_recipe_value_error_is_one_line_with_exit_2(capsys):
+    assert main(["layout-info", "layout=missing_hand.yaml"]) == 2
+    line = one_line_error(capsys)
+    assert "layout-info" in line and "missing_hand.yaml" in line and "does not exist" in line
