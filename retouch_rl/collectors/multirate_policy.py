@@ -131,6 +131,10 @@ class MultiRatePolicy(TensorDictModuleBase):
             self._gen = torch.Generator().manual_seed(self.seed)
         return torch.randn((n, HORIZON, STATE_DIM), generator=self._gen)
 
+    def __getstate__(self) -> dict:
+        # A torch.Generator does not pickle; a copy sent to a collector worker restarts from the seed.
+        return {**self.__dict__, "_gen": None}
+
     def reset_rng(self, seed: int | None = None) -> None:
         """Restart the noise stream (e.g. between evaluation runs)."""
         self.seed = self.seed if seed is None else int(seed)
