@@ -59,7 +59,7 @@ ARM_KP = (2000.0, 2000.0, 2000.0, 500.0, 500.0, 500.0)
 ARM_DAMPING = (120.0, 120.0, 60.0, 15.0, 15.0, 10.0)
 ARM_ARMATURE = (0.2, 0.2, 0.1, 0.02, 0.02, 0.02)
 ARM_FORCE = (400.0, 400.0, 250.0, 80.0, 80.0, 60.0)
-HAND_KP, HAND_FORCE, HAND_DAMPING, HAND_ARMATURE = 3.0, 1.2, 0.12, 0.002
+HAND_KP, HAND_FORCE, HAND_DAMPING, HAND_ARMATURE = 3.0, 1.2, 0.3, 0.002
 
 # Arm geometry (m): base height, upper arm, forearm, wrist links.
 BASE_H, UPPER, FORE, WRIST1, WRIST2 = 0.08, 0.42, 0.39, 0.08, 0.06
@@ -148,7 +148,7 @@ def _add_arm(spec: mujoco.MjSpec, cfg: SimConfig):
         ("forearm", (0, 0, UPPER), (0, 1, 0), (0, 0, 0, 0, 0, FORE), 0.04, 2.5),
         ("wrist_link_1", (0, 0, FORE), (0, 1, 0), (0, 0, 0, 0, 0, WRIST1), 0.035, 0.8),
         ("wrist_link_2", (0, 0, WRIST1), (1, 0, 0), (0, 0, 0, 0, 0, WRIST2), 0.035, 0.6),
-        ("hand", (0, 0, WRIST2), (0, 0, 1), (0, 0, 0, 0, 0, 0.025), 0.035, 0.4),
+        ("hand", (0, 0, WRIST2), (0, 0, 1), (0, 0, -0.01, 0, 0, 0.01), 0.03, 0.4),
     ]
     parent = base
     for k, (name, pos, axis, fromto, radius, mass) in enumerate(chain):

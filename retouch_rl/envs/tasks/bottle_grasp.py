@@ -144,10 +144,10 @@ class BottleGrasp(Task):
             goal = g + np.array([0.0, 0.0, LIFT_TARGET - self.base_height(sim)])
             return reach(sim, site, step_toward(g, goal, 0.004), CLOSE, rot)
         if np.linalg.norm(g - grasp) < 0.006 or (self.hand_contacts(sim) >= 1 and np.linalg.norm(g - grasp) < 0.015):
-            return reach(sim, site, grasp, CLOSE, rot)  # at the bottle: close the hand
+            return reach(sim, site, step_toward(g, grasp, 0.003), CLOSE, rot)  # at the bottle: close
         fingers_open = np.abs(sim.proprio[6:] - OPEN).max() < 0.3
         if aligned and fingers_open and _near_segment(g, pre, grasp, 0.012):
-            return reach(sim, site, step_toward(g, grasp, 0.006), OPEN, rot)  # palm onto the bottle
+            return reach(sim, site, step_toward(g, grasp, 0.004), OPEN, rot)  # palm onto the bottle
         if aligned and fingers_open and _near_segment(g, safe, pre, 0.015):
             return reach(sim, site, step_toward(g, pre, 0.01), OPEN, rot)
         # Anywhere else: rise clear of the bottle first, then fly to above the pre-grasp point.
