@@ -100,9 +100,11 @@ def test_refine_accepts_one_offset_per_env_and_unbatched_tds(policy):
         both = policy.refine(td.clone(), torch.tensor([4, 12]))[Keys.CHUNK]
         first = policy.refine(td[0:1].clone(), 4)[Keys.CHUNK]
         single = policy.refine(td[1].clone(), 12)[Keys.CHUNK]
+        unbatched = policy.full_pass(example_inputs(policy.cfg, batch=1, seed=5)[0])
     torch.testing.assert_close(both[0:1], first, rtol=0, atol=1e-5)
     torch.testing.assert_close(both[1], single, rtol=0, atol=1e-5)
     assert single.shape == (HORIZON, STATE_DIM)
+    assert unbatched[Keys.CHUNK].shape == (HORIZON, STATE_DIM) and unbatched[Keys.LATENTS].shape == (20, 32)
 
 
 def test_refine_names_the_missing_state_and_bad_offsets(policy):

@@ -22,7 +22,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from retouch_rl.layout import TactileLayout
-from retouch_rl.modules.attention_mask import block_flags, block_mask
+from retouch_rl.modules.attention_mask import block_flags, block_mask, joint_mask
 from retouch_rl.modules.baselines import CurrentFrameState, FlatTactileEncoder, HistoryTokenEncoder
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.context_backbone import TransformerLayer
@@ -152,18 +152,13 @@ class ActionExpert(nn.Module):
         k, v = context["k"], context["v"]
         return [(k[:, i], v[:, i]) for i in range(k.shape[1])]
 
-    def _mask(self, own: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """``(N, Np + N)`` own mask and ``(B, Lc)`` valid -> ``(B, 1, N, Lc + Np + N)``."""
-        b, n = valid.shape[0], own.shape[0]
-        return torch.cat([valid[:, None, :].expand(b, n, -1), own.expand(b, -1, -1)], dim=-1)[:, None]
-
     def forward(self, context, state, window, slots, x_t, t, with_aux: bool = False) -> ExpertPass:
         """Training pass over all own tokens at once (the directional mask keeps it exact)."""
         tokens = [self.prefix_tokens(state, window, slots), self.action_tokens(x_t, t)]
         if with_aux and self.num_aux:
             tokens.append(self.aux_queries.expand(state.shape[0], -1, -1))
         x = torch.cat(tokens, 1)
-        mask = self._mask(block_mask(self.own_flags(with_aux).to(x.device)), context["valid"])
+        mask = joint_mask(block_mask(self.own_flags(with_aux).to(x.device)), context["valid"])
         x, _, tapped = self.run_layers(x, self.context_kv(context), mask, tap=self.cfg.align_layer)
         x = self.final_norm(x)
         p, s = self.num_prefix, self.num_slots
@@ -175,7 +170,7 @@ class ActionExpert(nn.Module):
         """Prefix pass (no actions): returns the latents ``(B, S, D)`` and, per layer, the keys/values
         ``[context; prefix]`` ``(B, Hkv, Lc + Np, hd)`` that every Euler step reuses."""
         ctx = self.context_kv(context)
-        mask = self._mask(block_mask(self.prefix_flags().to(prefix.device)), context["valid"])
+        mask = joint_mask(block_mask(self.prefix_flags().to(prefix.device)), context["valid"])
         _, own, tapped = self.run_layers(prefix, ctx, mask, tap=self.cfg.align_layer)
         cache = [(torch.cat([ck, k], 2), torch.cat([cv, v], 2)) for (ck, cv), (k, v) in zip(ctx, own)]
         s = self.num_slots

@@ -181,6 +181,10 @@ class ReTouchPolicy(nn.Module):
         td.set(Keys.CHUNK, self.denormalize_actions(chunk))
         return td
 
+    def forward(self, td: TensorDict) -> TensorDict:
+        """Same as ``full_pass`` (the start of a chunk)."""
+        return self.full_pass(td)
+
     def refine(self, td: TensorDict, offset: int | torch.Tensor, update_latents: bool = True) -> TensorDict:
         """FAE only, at ``offset`` (int or ``(B,)``), with the newest ``Keys.TACTILE_WINDOW``.
 
