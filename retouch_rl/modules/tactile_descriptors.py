@@ -34,7 +34,11 @@ class PatchStatistics:
 
 def contact_weights(f: torch.Tensor, theta_c: float, gamma_c: float) -> torch.Tensor:
     """Soft contact weight of every taxel, ``w_j = sigmoid((||f_j|| - theta_c) / gamma_c)``: (..., N, 3) -> (..., N)."""
-    return torch.sigmoid((torch.linalg.vector_norm(f, dim=-1) - theta_c) / gamma_c)
+    return _gate(torch.linalg.vector_norm(f, dim=-1), theta_c, gamma_c)
+
+
+def _gate(norm: torch.Tensor, theta_c: float, gamma_c: float) -> torch.Tensor:
+    return torch.sigmoid((norm - theta_c) / gamma_c)
 
 
 def patch_statistics(
@@ -42,7 +46,7 @@ def patch_statistics(
 ) -> PatchStatistics:
     """Aggregate each patch's taxels: ``(..., F, N, 3)`` forces, ``(F, P, N)`` masks -> PatchStatistics."""
     norm = torch.linalg.vector_norm(f, dim=-1)  # (..., F, N)
-    w = contact_weights(f, theta_c, gamma_c)
+    w = _gate(norm, theta_c, gamma_c)  # contact_weights, reusing the norms
     weight_sum = torch.einsum("...fn,fpn->...fp", w, masks)
     gated_sum = torch.einsum("...fnc,fpn->...fpc", w[..., None] * f, masks)
     mean_force = gated_sum / weight_sum.clamp_min(eps)[..., None]

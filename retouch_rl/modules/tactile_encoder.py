@@ -139,11 +139,12 @@ class TactilePatchEncoder(nn.Module):
     def embed_patches(self, descriptor: torch.Tensor) -> torch.Tensor:
         """``h_p``: ``(..., F, P, 8) -> (..., F, P, D)``."""
         h = self.descriptor_mlp(descriptor)
+        identity = 0.0  # finger + patch embeddings, summed on the small (F, P, D) table first
         if self.finger_embedding is not None:
-            h = h + self.finger_embedding[:, None, :]
+            identity = identity + self.finger_embedding[:, None, :]
         if self.patch_embedding is not None:
-            h = h + self.patch_embedding
-        return h
+            identity = identity + self.patch_embedding
+        return h + identity
 
     def pool_patches(self, h: torch.Tensor, area: torch.Tensor) -> torch.Tensor:
         """``z = LN(sum_p softmax_p(g(SiLU(h_p)) + log(a_p + eps)) h_p)``: ``(..., F, P, D), (..., F, P) -> (..., F, D)``."""
