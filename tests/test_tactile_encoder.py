@@ -5,6 +5,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from tensordict import TensorDict
 
 from retouch_rl.layout import TactileLayout, builtin_layout
@@ -130,6 +132,19 @@ def test_permuting_taxels_inside_one_patch_leaves_the_finger_token_unchanged():
     y = x.clone()
     y[:, 1] = x[:, 1, perm]
     assert not torch.equal(x, y)
+    torch.testing.assert_close(enc.frame_tokens(y), enc.frame_tokens(x), atol=1e-5, rtol=1e-5)
+
+
+@settings(max_examples=15, deadline=None)
+@given(finger=st.integers(0, F - 1), patch=st.integers(0, LAYOUT.num_patches - 1), seed=st.integers(0, 2**16))
+def test_any_within_patch_permutation_leaves_every_token_unchanged(finger, patch, seed):
+    enc = make_encoder()
+    x = contact_frames(1, seed=seed, density=0.5)
+    members = torch.nonzero(LAYOUT.patch_index()[finger] == patch).flatten()
+    perm = torch.arange(N)
+    perm[members] = members[torch.randperm(len(members), generator=torch.Generator().manual_seed(seed))]
+    y = x.clone()
+    y[:, finger] = x[:, finger, perm]
     torch.testing.assert_close(enc.frame_tokens(y), enc.frame_tokens(x), atol=1e-5, rtol=1e-5)
 
 
