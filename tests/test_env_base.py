@@ -115,3 +115,16 @@ def test_gymnasium_ids_are_registered_for_all_tasks():
     env = gym.make("retouch_rl/ButtonPress-v0", render=False)
     obs, info = env.reset(seed=0)
     assert obs["proprio"].shape == (18,) and info["score"] == 0.0 and "images" not in obs
+
+
+def test_thumb_and_index_pads_meet_in_a_pinch(sim):
+    from retouch_rl.envs.expert_utils import pinch
+
+    sim.reset(0)
+    q = HOME.copy()
+    q[6:] = pinch(1.3)
+    for _ in range(50):
+        sim.step(q)
+    thumb, index = sim.tactile[0].sum(0), sim.tactile[1].sum(0)
+    assert thumb[2] > 1.0 and index[2] > 1.0  # both pads pressed (+z = inward normal)
+    assert (np.linalg.norm(sim.tactile[0], axis=-1) > 0.01).sum() >= 3

@@ -26,6 +26,19 @@ OPEN = hand_posture()
 POINT = hand_posture(middle_mcp=1.6, middle_pip=1.8, ring_mcp=1.6, ring_pip=1.8, little_mcp=1.6, little_pip=1.8)
 
 
+# Thumb-index pinch: the thumb swung in front of the palm (opposed), the index flexing onto it;
+# middle, ring and little curled out of the way. PINCH_OPEN is the same with a ~4 cm aperture.
+_CURLED = dict(middle_mcp=1.6, middle_pip=1.8, ring_mcp=1.6, ring_pip=1.8, little_mcp=1.6, little_pip=1.8)
+PINCH_OPEN = hand_posture(thumb_rot=1.53, index_mcp=-0.2, index_pip=0.0, **_CURLED)
+PINCH = hand_posture(thumb_rot=1.53, index_mcp=0.4, index_pip=0.6, **_CURLED)
+
+
+def pinch(closure: float) -> np.ndarray:
+    """Hand posture between ``PINCH_OPEN`` (0) and ``PINCH`` (1, pads touching); values above 1
+    squeeze harder (the compliant servos turn the extra angle into grip force)."""
+    return PINCH_OPEN + float(closure) * (PINCH - PINCH_OPEN)
+
+
 def hand_down(yaw: float = 0.0) -> np.ndarray:
     """Hand rotation (columns: hand x, y, z in world): fingers down, palm toward -x turned by ``yaw``."""
     c, s = np.cos(yaw), np.sin(yaw)

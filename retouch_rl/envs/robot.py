@@ -70,12 +70,12 @@ PALM_CENTER_Z = 0.075
 PALM_TOP = PALM_CENTER_Z + PALM_HALF[2]
 HEEL_HALF = (0.011, 0.04, 0.0135)
 FINGER_Y = {"index": 0.0315, "middle": 0.0105, "ring": -0.0105, "little": -0.0315}
-PROXIMAL = {"thumb": 0.040, "index": 0.045, "middle": 0.048, "ring": 0.045, "little": 0.038}
+PROXIMAL = {"thumb": 0.050, "index": 0.045, "middle": 0.048, "ring": 0.045, "little": 0.038}
 DISTAL = 0.020  # distal phalanx length before the pad
 LINK_RADIUS = 0.008
 PAD_TILT = 0.45  # rad: the pad's normal leans from palmar toward the tip
-THUMB_PIVOT = (PALM_HALF[0], 0.032, 0.05)
-THUMB_OFFSET = 0.030  # distance from the thumb pivot to the thumb's first flexion joint
+THUMB_PIVOT = (PALM_HALF[0], 0.032, 0.09)
+THUMB_OFFSET = 0.045  # distance from the thumb pivot to the thumb's first flexion joint
 
 ROBOT_RGBA = (0.55, 0.58, 0.62, 1.0)
 HAND_RGBA = (0.25, 0.27, 0.30, 1.0)

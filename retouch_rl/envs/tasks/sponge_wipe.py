@@ -160,8 +160,10 @@ class SpongeWipe(Task):
             if len(marks):
                 near = marks[np.argmin(np.linalg.norm(marks - sponge[:2], axis=1))]
                 goal_xy = contact[:2] + step_toward(sponge[:2], near, SPEED) - sponge[:2]
-            dz = float(np.clip(0.0015 * (PRESS_FORCE - self.press_force(sim)), -0.004, 0.004))
-            return reach(sim, site, np.array([*goal_xy, contact[2] - dz]) + offset, OPEN, rot)
+            # The press depth is set relative to the sponge's top, not the (bent-back) fingertips,
+            # so the compliant fingers cannot wind the arm down onto the sponge.
+            depth = float(np.clip(0.005 + 0.0005 * (PRESS_FORCE - self.press_force(sim)), 0.0, 0.012))
+            return reach(sim, site, np.array([*goal_xy, top - depth]) + offset, OPEN, rot)
         cruise = top + 0.05
         if lateral > 0.008:
             # Away from the sponge: rise to cruise height when low and off to the side, then go over it.
