@@ -221,7 +221,8 @@ class ScratchContextBackbone(TensorDictModuleBase):
         batch = x.shape[0]
         text, text_valid = self.text(instruction, task_id, batch)
         x = torch.cat([x, text], 1)  # (B, Lc, D)
-        valid = torch.cat([torch.ones(batch, x.shape[1] - text.shape[1], dtype=torch.bool), text_valid], 1)
+        images_valid = torch.ones(batch, x.shape[1] - text.shape[1], dtype=torch.bool, device=x.device)
+        valid = torch.cat([images_valid, text_valid], 1)
         mask = block_mask(torch.zeros_like(valid, dtype=torch.long), valid)[:, None]  # (B, 1, Lc, Lc)
         ks, vs = [], []
         for layer in self.layers[:-1]:

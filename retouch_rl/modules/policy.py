@@ -21,6 +21,7 @@ from typing import Any, Mapping
 import torch
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from retouch_rl.layout import TactileLayout, builtin_layout
@@ -46,8 +47,8 @@ def _stat(stats: Any, name: str, part: str) -> torch.Tensor | None:
     return None
 
 
-class ReTouchPolicy(nn.Module):
-    """The ReTouch policy (any variant of ``PolicyConfig.variant``).
+class ReTouchPolicy(TensorDictModuleBase):
+    """The ReTouch policy (any variant of ``PolicyConfig.variant``); ``forward`` is ``full_pass``.
 
     ``deploy=True`` builds only what deployment needs (backbone + FAE), as ``load_deployable`` does.
     ``backbone`` may be any object following ``ContextBackbone`` (e.g. a pretrained pi0 adapter).
@@ -62,6 +63,10 @@ class ReTouchPolicy(nn.Module):
     ) -> None:
         super().__init__()
         self.cfg = cfg = cfg if cfg is not None else PolicyConfig.preset("small")
+        self.in_keys = [(Keys.IMAGES, v) for v in cfg.views] + [
+            Keys.INSTRUCTION, Keys.TASK_ID, Keys.PROPRIO, Keys.TACTILE_WINDOW, Keys.NOISE,
+        ]
+        self.out_keys = [Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS, Keys.CHUNK]
         self.layout = layout if layout is not None else builtin_layout()
         self.backbone = backbone if backbone is not None else ScratchContextBackbone(cfg)
         self._check_backbone()
