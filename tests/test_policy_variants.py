@@ -114,3 +114,23 @@ def test_bad_inputs_name_the_field():
         policy.full_pass(td.clone().exclude((Keys.IMAGES, "front")))
     with pytest.raises(ValueError, match="variant"):
         PolicyConfig.preset("tiny", variant="pi05")
+
+
+def test_training_steps_reduce_the_loss_on_a_fixed_batch():
+    torch.manual_seed(0)
+    policy = ReTouchPolicy(PolicyConfig.preset("tiny"))
+    batch = example_inputs(policy.cfg, batch=4, seed=0)
+    opt = torch.optim.AdamW(policy.parameters(), lr=3e-3)
+
+    def total(seed):
+        losses = ReTouchLoss(policy, seed=seed)(batch)  # fixed noise/times/offsets
+        return sum(v for k, v in losses.items() if k.startswith("loss_"))
+
+    with torch.no_grad():
+        start = total(0).item()
+    for _ in range(40):
+        opt.zero_grad()
+        total(0).backward()
+        opt.step()
+    with torch.no_grad():
+        assert total(0).item() < 0.5 * start
