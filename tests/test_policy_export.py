@@ -72,6 +72,7 @@ def test_load_rejects_another_layout(exported, tmp_path):
     _, path = exported
     meta = json.loads((path / "config.json").read_text())
     meta["layout_fingerprint"] = "0" * 16
+    del meta["layout_spec"]
     (tmp_path / "config.json").write_text(json.dumps(meta))
     (tmp_path / "model.safetensors").write_bytes((path / "model.safetensors").read_bytes())
     with pytest.raises(ValueError, match="layout"):
@@ -86,3 +87,16 @@ def test_set_normalization_names_a_bad_field():
         policy.set_normalization(bad)
     with pytest.raises(ValueError, match="proprio_mean"):
         policy.set_normalization({"action_mean": torch.zeros(18), "action_std": torch.ones(18)})
+
+
+def test_export_carries_its_tactile_layout(tmp_path):
+    from retouch_rl.layout import TactileLayout, builtin_layout
+
+    spec = builtin_layout().to_dict()
+    maps = spec["patch_maps"]
+    first = sorted(maps)[0]
+    maps[first] = maps[first][::-1]  # another hand: the same grid wired the other way round
+    other = TactileLayout.from_dict({**spec, "name": "mirrored_hand"})
+    policy = ReTouchPolicy(PolicyConfig.preset("tiny"), layout=other)
+    loaded = ReTouchPolicy.load_deployable(policy.export_deployable(tmp_path / "p"))
+    assert loaded.layout.fingerprint() == other.fingerprint() != builtin_layout().fingerprint()

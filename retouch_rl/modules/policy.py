@@ -256,17 +256,26 @@ class ReTouchPolicy(TensorDictModuleBase):
         path.mkdir(parents=True, exist_ok=True)
         keep = ("backbone.", "fae.", "action_", "proprio_")
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if k.startswith(keep)}
-        meta = {"config": self.cfg.to_dict(), "layout": self.layout.name, "layout_fingerprint": self.layout.fingerprint()}
+        meta = {
+            "config": self.cfg.to_dict(),
+            "layout": self.layout.name,
+            "layout_fingerprint": self.layout.fingerprint(),
+            "layout_spec": self.layout.to_dict(),  # the hand travels with the weights
+        }
         _atomic(path / "model.safetensors", lambda tmp: save_file(tensors, tmp))
         _atomic(path / "config.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2, sort_keys=True)))
         return path
 
     @classmethod
     def load_deployable(cls, path: str | Path, layout: TactileLayout | None = None) -> "ReTouchPolicy":
-        """Rebuild the deploy-only policy written by ``export_deployable`` (no pickle is loaded)."""
+        """Rebuild the deploy-only policy written by ``export_deployable`` (no pickle is loaded).
+
+        The tactile layout is the one stored in the export unless ``layout`` is given (it must match).
+        """
         path = Path(path)
         meta = json.loads((path / "config.json").read_text())
-        layout = layout if layout is not None else builtin_layout()
+        if layout is None:
+            layout = TactileLayout.from_dict(meta["layout_spec"]) if "layout_spec" in meta else builtin_layout()
         if meta["layout_fingerprint"] != layout.fingerprint():
             raise ValueError(f"{path}: layout {meta['layout']!r} does not match the given layout {layout.name!r}")
         policy = cls(PolicyConfig(**meta["config"]), layout, deploy=True)
