@@ -5,11 +5,17 @@ stay under 10%), and the peak RSS of the process, from the real recipe on a gene
 
     python benchmarks/bench_train.py                 # small and tiny, 1 thread
     python benchmarks/bench_train.py --threads 2 --steps 30
+
+Each measurement runs in its own process, so its peak RSS is its own.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -57,32 +63,49 @@ def final_metrics(out: Path) -> dict:
     return {k: float(v[-1, 1]) for k, v in ckpt["history"].items() if k.startswith("time/")}
 
 
+def one(stage: str, preset: str, steps: int, batch_size: int, threads: int, tmp: Path) -> dict:
+    """One (stage, preset) measurement in this process; peak RSS is this process's own."""
+    torch.set_num_threads(threads)
+    size = PolicyConfig.preset(preset).image_size
+    data_dir = tmp / f"demos_{size}"
+    if not data_dir.exists():
+        write_synthetic_dataset(data_dir, num_episodes=12, min_length=60, max_length=120, image_size=size, seed=0)
+    fn = run_train if stage == "train" else run_pretrain
+    t0 = time.perf_counter()
+    m = fn(preset, data_dir, tmp / f"{stage}_{preset}", steps, batch_size)
+    m["wall_s"] = time.perf_counter() - t0
+    m["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    return m
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--presets", nargs="+", default=["small", "tiny"])
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--batch-size", type=int, default=8, help="stage 2 (paper: 8); stage 1 uses 32")
+    ap.add_argument("--one", nargs=3, metavar=("STAGE", "PRESET", "DIR"), help=argparse.SUPPRESS)
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    if args.one:  # child process: print one JSON line
+        stage, preset, tmp = args.one
+        bs = args.batch_size if stage == "train" else 32
+        print("RESULT " + json.dumps(one(stage, preset, args.steps, bs, args.threads, Path(tmp))))
+        return
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
         for preset in args.presets:
-            size = PolicyConfig.preset(preset).image_size
-            data_dir = tmp / f"demos_{size}"
-            if not data_dir.exists():
-                write_synthetic_dataset(data_dir, num_episodes=12, min_length=60, max_length=120, image_size=size, seed=0)
-            for stage, fn, bs in (("train", run_train, args.batch_size), ("pretrain_tpe", run_pretrain, 32)):
-                t0 = time.perf_counter()
-                m = fn(preset, data_dir, tmp / f"{stage}_{preset}", args.steps, bs)
-                rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB -> MiB (Linux)
-                rows.append((stage, preset, bs, m["time/steps_per_s"], m["time/samples_per_s"], 100 * m["time/data_share"],
-                             rss, time.perf_counter() - t0))
-    print(f"\nthreads={args.threads}, steps={args.steps} (metrics: mean of the second half of the steps), peak RSS is cumulative")
+            for stage in ("train", "pretrain_tpe"):
+                cmd = [sys.executable, __file__, "--one", stage, preset, tmp, "--threads", str(args.threads),
+                       "--steps", str(args.steps), "--batch-size", str(args.batch_size)]
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+                m = json.loads(out.split("RESULT ", 1)[1])
+                rows.append((stage, preset, args.batch_size if stage == "train" else 32, m))
+    load = os.getloadavg()[0]
+    print(f"\nthreads={args.threads}, steps={args.steps} (metrics: mean of the second half), load average {load:.1f}")
     print(f"{'stage':<13} {'preset':<6} {'batch':>5} {'steps/s':>8} {'samples/s':>10} {'data %':>7} {'peak RSS MiB':>13} {'wall s':>7}")
-    for r in rows:
-        print(f"{r[0]:<13} {r[1]:<6} {r[2]:>5} {r[3]:>8.2f} {r[4]:>10.1f} {r[5]:>7.2f} {r[6]:>13.0f} {r[7]:>7.1f}")
+    for stage, preset, bs, m in rows:
+        print(f"{stage:<13} {preset:<6} {bs:>5} {m['time/steps_per_s']:>8.2f} {m['time/samples_per_s']:>10.1f} "
+              f"{100 * m['time/data_share']:>7.2f} {m['peak_rss_mib']:>13.0f} {m['wall_s']:>7.1f}")
 
 
 if __name__ == "__main__":
