@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 
 from retouch_rl.envs.expert_utils import OPEN, hand_palm_down, reach, step_toward
+from retouch_rl.envs.robot import HOME
 from retouch_rl.envs.spec_utils import WORLD_CONAFFINITY, WORLD_CONTYPE, set_contact
 from retouch_rl.envs.task import Task, register_task
 
@@ -74,6 +75,7 @@ class SpongeWipe(Task):
         hand_bodies = [b for b in sim._robot_bodies() if b >= m.body("hand").id]
         self.hand_geom = np.isin(m.geom_bodyid, hand_bodies)
         self._force = np.zeros(6)
+        self.contact_local = _open_hand_point(sim, self.tips[:3])
 
     def reset(self, sim, rng):
         super().reset(sim, rng)
@@ -141,37 +143,48 @@ class SpongeWipe(Task):
     # ---- expert --------------------------------------------------------------------------------
     def expert(self, sim):
         d = sim.data
-        tips = d.site_xpos[self.tips[:3]]
-        contact = tips.mean(0)  # where the fingers press: between index, middle and ring pads
-        site = self.tips[1]
-        offset = d.site_xpos[site] - contact
+        rot = hand_palm_down(PITCH)
+        # Control the point between the index, middle and ring pads *of the straight hand*, rigid
+        # in the hand frame: the real fingertips bend back under load, and steering them would
+        # wind the arm further every step.
+        palm = d.site_xpos[sim.palm_site]
+        contact = palm + d.xmat[sim.ik.hand_body].reshape(3, 3) @ self.contact_local
         sponge = d.xpos[self.sponge].copy()
         top = sponge[2] + SPONGE_HALF[2]
-        rot = hand_palm_down(PITCH)
 
-        def go(goal, step):
-            return reach(sim, site, step_toward(contact, goal, step) + offset, OPEN, rot)
+        def go(target):
+            return reach(sim, sim.palm_site, target - rot @ self.contact_local, OPEN, rot)
 
         lateral = np.linalg.norm((contact - sponge)[:2])
-        if self.hand_force(sim) > 0.5 and lateral < 0.02:
-            # On the sponge: drag it toward the nearest mark left, holding the press force.
+        if self.hand_force(sim) > 0.5 and lateral < 0.025:
+            # On the sponge: drag it toward the nearest mark left, pressing with a depth set by
+            # the sponge-board force (proportional, about the depth that gives PRESS_FORCE).
             marks = self.mark_xy(sim)[self.remaining]
             goal_xy = contact[:2]
             if len(marks):
                 near = marks[np.argmin(np.linalg.norm(marks - sponge[:2], axis=1))]
                 goal_xy = contact[:2] + step_toward(sponge[:2], near, SPEED) - sponge[:2]
-            # The press depth is set relative to the sponge's top, not the (bent-back) fingertips,
-            # so the compliant fingers cannot wind the arm down onto the sponge.
             depth = float(np.clip(0.005 + 0.0005 * (PRESS_FORCE - self.press_force(sim)), 0.0, 0.012))
-            return reach(sim, site, np.array([*goal_xy, top - depth]) + offset, OPEN, rot)
+            return go(np.array([*goal_xy, top - depth]))
         cruise = top + 0.05
         if lateral > 0.008:
             # Away from the sponge: rise to cruise height when low and off to the side, then go over it.
             if contact[2] < top + 0.03 and lateral > 0.02:
-                return go(np.array([contact[0], contact[1], cruise]), 0.012)
-            return go(np.array([sponge[0], sponge[1], max(min(contact[2], cruise), top + 0.01)]), 0.012)
+                return go(step_toward(contact, np.array([contact[0], contact[1], cruise]), 0.012))
+            goal = np.array([sponge[0], sponge[1], max(min(contact[2], cruise), top + 0.01)])
+            return go(step_toward(contact, goal, 0.012))
         # Over the sponge: descend onto it (the fingers are compliant; aim a little into it).
-        return go(np.array([sponge[0], sponge[1], top - 0.005]), 0.006)
+        return go(step_toward(contact, np.array([sponge[0], sponge[1], top - 0.005]), 0.006))
+
+
+def _open_hand_point(sim, sites) -> np.ndarray:
+    """Mean of ``sites`` with the hand open (fingers straight), relative to the palm site, in the
+    hand frame."""
+    d = mujoco.MjData(sim.model)
+    d.qpos[sim.qpos_adr] = HOME
+    mujoco.mj_kinematics(sim.model, d)
+    r = d.xmat[sim.ik.hand_body].reshape(3, 3)
+    return r.T @ (d.site_xpos[sites].mean(0) - d.site_xpos[sim.palm_site])
 
 
 def _spaced_points(rng: np.random.Generator, n: int, half: tuple[float, float], spacing: float) -> np.ndarray:
