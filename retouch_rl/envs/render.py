@@ -9,10 +9,14 @@ from __future__ import annotations
 import importlib
 import os
 
-import mujoco
+# llvmpipe's rasterizer threads cost more than they give for three small views, and collectors
+# run one env per core: render in the calling thread (measured 133 vs 80 frames/s with 2 threads).
+os.environ.setdefault("LP_NUM_THREADS", "0")
+
+import mujoco  # noqa: E402
 import numpy as np
 
-from retouch_rl.schema import VIEWS
+from retouch_rl.schema import VIEWS  # noqa: E402
 
 _BACKENDS = ("egl", "osmesa")
 

@@ -120,33 +120,44 @@ class TactileHandTorchEnv(EnvBase):
         return tensordict.get("_reset").reshape(self.num_envs).cpu().numpy().astype(bool)
 
     def _pack(self, done, terminated, truncated, reward) -> TensorDictBase:
+        """The output TensorDict. A single env skips stacking (the per-step overhead matters at
+        > 1000 steps/s); the instruction's non-tensor leaf is built once and shared."""
         sims = [e.sim for e in self.envs]
+        one = self.num_envs == 1
+
+        def gather(values):
+            return torch.from_numpy(values[0] if one else np.stack(values))
+
         data = {
-            Keys.TACTILE: torch.from_numpy(np.stack([s.tactile for s in sims])),
-            Keys.TACTILE_WINDOW: torch.from_numpy(np.stack([s.tactile_window for s in sims])),
-            Keys.PROPRIO: torch.from_numpy(np.stack([s.proprio for s in sims])),
-            Keys.TASK_ID: torch.full((self.num_envs,), self.envs[0].task_id, dtype=torch.int64),
-            Keys.SCORE: torch.tensor([s.status.credit for s in sims], dtype=torch.float32),
-            Keys.SUCCESS: torch.tensor([s.status.success for s in sims], dtype=torch.bool),
-            "done": done,
-            "terminated": terminated,
-            "truncated": truncated,
+            Keys.TACTILE: gather([s.tactile for s in sims]),
+            Keys.TACTILE_WINDOW: gather([s.tactile_window for s in sims]),
+            Keys.PROPRIO: gather([s.proprio for s in sims]),
+            Keys.TASK_ID: torch.full(self.batch_size, self.envs[0].task_id, dtype=torch.int64),
+            Keys.SCORE: torch.tensor([s.status.credit for s in sims], dtype=torch.float32).reshape(self.batch_size),
+            Keys.SUCCESS: torch.tensor([s.status.success for s in sims], dtype=torch.bool).reshape(self.batch_size),
+            "done": done.reshape(*self.batch_size, 1),
+            "terminated": terminated.reshape(*self.batch_size, 1),
+            "truncated": truncated.reshape(*self.batch_size, 1),
         }
         if reward is not None:
-            data["reward"] = reward
+            data["reward"] = reward.reshape(*self.batch_size, 1)
         if self.expert_labels:
-            data[Keys.EXPERT_ACTION] = torch.from_numpy(np.stack([e.expert_action() for e in self.envs]))
+            data[Keys.EXPERT_ACTION] = gather([e.expert_action() for e in self.envs])
         if self.render_images:
             views = [e.images() for e in self.envs]
-            data[Keys.IMAGES] = {v: torch.from_numpy(np.stack([im[v] for im in views])) for v in VIEWS}
-        td = TensorDict(data, batch_size=[self.num_envs], device=self.device)
-        if self.num_envs == 1:
-            td = td[0]
-            td.set_non_tensor(Keys.INSTRUCTION, self.instruction)
-        else:
-            text = [NonTensorData(self.instruction, device=self.device) for _ in self.envs]
-            td.set(Keys.INSTRUCTION, NonTensorStack(*text))
+            data[Keys.IMAGES] = {v: gather([im[v] for im in views]) for v in VIEWS}
+        td = TensorDict(data, batch_size=self.batch_size, device=self.device)
+        td.set(Keys.INSTRUCTION, self._instruction_leaf())
         return td
+
+    def _instruction_leaf(self):
+        if getattr(self, "_instruction", None) is None:
+            if self.num_envs == 1:
+                self._instruction = NonTensorData(self.instruction, device=self.device)
+            else:
+                text = [NonTensorData(self.instruction, device=self.device) for _ in self.envs]
+                self._instruction = NonTensorStack(*text)
+        return self._instruction
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         for env in getattr(self, "envs", []):

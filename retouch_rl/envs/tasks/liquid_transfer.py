@@ -11,7 +11,7 @@ source's liquid surface, dispenses into the beaker while the tip is inside or ju
 beaker's opening, and spills anywhere else.
 
 Randomized per episode (seeded): holder, source and beaker positions, liquid level, dropper mass,
-bulb friction and squeeze threshold (30-45 N on the pads; the images do not show it). The beaker is transparent.
+bulb friction and squeeze threshold (40-55 N on the pads; the images do not show it). The beaker is transparent.
 Setting ``lighting``: the two scene lights and the headlight change colour, brightness and
 direction during the episode (random phases and frequencies per episode).
 
@@ -36,10 +36,10 @@ TUBE_R, TUBE_HALF = 0.006, 0.05
 TIP_BELOW = BULB_HALF + 2 * TUBE_HALF  # tip below the bulb centre
 CAPACITY = 1.0  # ml
 RATE = 2.5  # ml/s through a squeezed bulb
-SQUEEZE_RANGE = (30.0, 45.0)  # N on the pads, bulb threshold
-MASS_RANGE = (0.03, 0.08)  # kg
+SQUEEZE_RANGE = (40.0, 55.0)  # N on the pads, bulb threshold
+MASS_RANGE = (0.08, 0.15)  # kg
 # Holder: a post with a square well that keeps the dropper upright, bulb resting on its top.
-HOLDER_HALF, HOLDER_TOP, WELL_HALF = 0.015, 0.105, 0.009
+HOLDER_HALF, HOLDER_TOP, WELL_HALF = 0.018, 0.105, 0.012
 # Vessels: octagonal glass walls on a base disc.
 SOURCE_R, SOURCE_H = 0.035, 0.06  # inner radius, rim height
 BEAKER_R, BEAKER_H = 0.04, 0.07
@@ -54,7 +54,7 @@ LIFTED = 0.02  # m above its rest pose: the dropper has been taken
 GRASP_UP = 0.002  # m: the grasp centre sits this far above the bulb centre
 CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5, middle_pip=1.5,
                      ring_mcp=1.5, ring_pip=1.5, little_mcp=1.5, little_pip=1.5)
-LIGHT_GRIP = 0.06  # rad: a holding grip commands the fingers this far past where they are
+LIGHT_GRIP = 0.08  # rad: a holding grip commands the fingers this far past where they are
 APPROACH_Y = -0.07  # m: the pre-grasp stands off the bulb on the -y side (the palm faces +y)
 CRUISE = 0.06  # m: the tip travels this high above the taller vessel's rim
 
@@ -109,6 +109,7 @@ class LiquidTransfer(Task):
         self.bulb = sim.geom_id("dropper_bulb")
         self.qadr = int(m.jnt_qposadr[sim.joint_id("dropper")])
         self.tip = sim.site_id("dropper_tip")
+        self.inertia_per_kg = m.body_inertia[self.body] / m.body_mass[self.body]
         self.holder = sim.body_id("holder")
         self.source = sim.body_id("source")
         self.beaker = sim.body_id("beaker")
@@ -136,7 +137,9 @@ class LiquidTransfer(Task):
         # The liquid column is a fixed-size cylinder sunk into the table to show this level.
         m.body_pos[self.liquid] = [sx, sy, self.level - LEVEL_RANGE[1] / 2]
         m.body_pos[self.beaker] = [rng.uniform(*BEAKER_XY[0]), rng.uniform(*BEAKER_XY[1]), 0.0]
-        m.body_mass[self.body] = rng.uniform(*MASS_RANGE)
+        mass = rng.uniform(*MASS_RANGE)
+        m.body_mass[self.body] = mass
+        m.body_inertia[self.body] = self.inertia_per_kg * mass  # keep the rigid body consistent
         m.geom_friction[self.bulb, 0] = rng.uniform(0.8, 1.2)
         self.squeeze_n = float(rng.uniform(*SQUEEZE_RANGE))
         self.volume = 0.0  # ml in the dropper
@@ -263,6 +266,8 @@ class LiquidTransfer(Task):
             return self._grasp(sim, g, hand_now, rot)
         tip = self.tip_pos(sim)
         light = np.clip(sim.proprio[6:].astype(np.float64) + LIGHT_GRIP * (CLOSE > 0), OPEN, CLOSE)
+        if self.volume <= 0.0 and np.linalg.norm((tip - d.xpos[self.source])[:2]) > 0.03:
+            light = CLOSE  # squeezing an empty dropper spills nothing: hold it firmly until the source
         squeezing = self.squeezed(sim)
         if self.volume > 0.0 and self.over_beaker(sim):
             started = self.volume < CAPACITY - 1e-6 or squeezing
