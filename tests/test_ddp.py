@@ -35,26 +35,29 @@ def sharded_batches(rank: int, world: int, seed: int = 0, global_batch: int = 2 
         yield {"x": x[rank::world], "y": y[rank::world], "rows": torch.arange(global_batch)[rank::world]}
 
 
-def run(rank: int, world: int, port: int, out: str) -> None:
+def run(rank: int, world: int, port: int, out: str, loop_steps: int = STEPS, resume: bool = False,
+        dropout: float = 0.0) -> None:
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
                       MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
     ctx = init_distributed("cpu")
     torch.manual_seed(rank)  # different init per rank: DDP must broadcast rank 0's weights
-    model = nn.Sequential(nn.Linear(5, 16), nn.Tanh(), nn.Linear(16, 1))
+    model = nn.Sequential(nn.Linear(5, 16), nn.Tanh(), nn.Dropout(dropout), nn.Linear(16, 1))
     opt, sched = build_optimizer({"all": list(model.parameters())}, OPTIM, total_steps=STEPS)
     seen = []
 
     def batches(start):
-        assert start == 0  # no resume here
-        for b in sharded_batches(ctx.rank, ctx.world_size):
-            seen.append(b.pop("rows"))
-            yield b
+        for k, b in enumerate(sharded_batches(ctx.rank, ctx.world_size)):
+            if k >= start:
+                seen.append(b.pop("rows"))
+                yield b
 
-    trainer = Trainer(LoopConfig(total_steps=STEPS, log_every=1, ckpt_every=1, progress=False), model=model,
+    trainer = Trainer(LoopConfig(total_steps=loop_steps, log_every=1, ckpt_every=1, progress=False), model=model,
                       loss=MSELoss(model), optimizer=opt, scheduler=sched, make_batches=batches, ctx=ctx,
                       run_dir=os.path.join(out, "run"), logger=RunLogger({"backends": ["csv"]}, os.path.join(out, "run"), "ddp", enabled=ctx.is_main),
                       identity={"model_config": {}, "layout": None, "split_id": None}, batch_size=PER_RANK)
+    if resume:
+        trainer.resume()
     trainer.run()
     torch.save({"weights": model.state_dict(), "rows": torch.cat(seen)}, os.path.join(out, f"rank{rank}.pt"))
     shutdown(ctx)
@@ -76,7 +79,7 @@ def test_two_cpu_ranks_end_with_identical_weights(tmp_path):
     assert len(set(r0["rows"].tolist()) | set(r1["rows"].tolist())) == 2 * PER_RANK
     # the averaged gradient equals one process on the whole global batch
     torch.manual_seed(0)
-    ref = nn.Sequential(nn.Linear(5, 16), nn.Tanh(), nn.Linear(16, 1))
+    ref = nn.Sequential(nn.Linear(5, 16), nn.Tanh(), nn.Dropout(0.0), nn.Linear(16, 1))
     opt, sched = build_optimizer({"all": list(ref.parameters())}, OPTIM, total_steps=STEPS)
     data = sharded_batches(0, 1)
     for _ in range(STEPS):
@@ -92,6 +95,18 @@ def test_two_cpu_ranks_end_with_identical_weights(tmp_path):
     # only rank 0 wrote checkpoints and logs
     ckpts = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert ckpts == ["final.pt", "last.pt"]
+
+
+def test_two_rank_resume_matches_uninterrupted_run(tmp_path):
+    """Dropout draws from each rank's own RNG: a resume must restore every rank's state."""
+    mp.spawn(run, args=(2, free_port(), str(tmp_path / "full"), STEPS, False, 0.3), nprocs=2, join=True)
+    mp.spawn(run, args=(2, free_port(), str(tmp_path / "part"), 1, False, 0.3), nprocs=2, join=True)  # "killed"
+    mp.spawn(run, args=(2, free_port(), str(tmp_path / "part"), STEPS, True, 0.3), nprocs=2, join=True)
+    full, part = (torch.load(tmp_path / r / "run" / "checkpoints" / "final.pt", weights_only=True) for r in ("full", "part"))
+    assert len(part["rng"]) == 2 and not torch.equal(part["rng"][0]["torch"], part["rng"][1]["torch"])
+    assert torch.equal(full["history"]["loss_mse"], part["history"]["loss_mse"])
+    for k, v in full["model"].items():
+        assert torch.equal(v, part["model"][k]), k
 
 
 def test_torchrun_two_cpu_ranks_train_recipe(tmp_path):

@@ -99,6 +99,15 @@ def weights_spread(module: nn.Module, ctx: DistContext) -> float:
     return float((hi - lo).max().item())
 
 
+def gather_objects(obj, ctx: DistContext) -> list:
+    """``[obj of rank 0, obj of rank 1, ...]`` on every rank (``[obj]`` when single-process)."""
+    if not ctx.distributed:
+        return [obj]
+    out = [None] * ctx.world_size
+    dist.all_gather_object(out, obj)
+    return out
+
+
 def barrier(ctx: DistContext) -> None:
     if ctx.distributed:
         dist.barrier()

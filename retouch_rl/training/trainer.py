@@ -122,13 +122,13 @@ class Trainer:
     def last_path(self) -> Path:
         return self.ckpt_dir / "last.pt"
 
-    def state(self) -> dict:
+    def state(self, rng: list[dict]) -> dict:
         return {
             "model": self.model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "ema": self.ema.state_dict() if self.ema else None,
-            "rng": capture_rng(self.generators),
+            "rng": rng,  # one entry per rank: each rank draws its own noise
             "step": self.step,
             "batches": self.batches,
             "world_size": self.ctx.world_size,
@@ -138,9 +138,10 @@ class Trainer:
         }
 
     def save(self, name: str = "last.pt") -> Path | None:
+        rng = D.gather_objects(capture_rng(self.generators), self.ctx)  # every rank takes part
         if not self.ctx.is_main:  # rank 0 writes; the others hold identical weights
             return None
-        return save_checkpoint(self.ckpt_dir / name, self.state())
+        return save_checkpoint(self.ckpt_dir / name, self.state(rng))
 
     def resume(self, path: str | Path | None = None) -> None:
         """Restore everything from ``path`` (default: this run's ``last.pt``)."""
@@ -159,7 +160,7 @@ class Trainer:
         self.step, self.batches = int(ckpt["step"]), int(ckpt["batches"])
         self.logger.history.load_state_dict(ckpt["history"], upto_step=self.step)
         self._iter = self.make_batches(self.batches)  # the iterator position
-        restore_rng(ckpt["rng"], self.generators)  # after opening the iterator, which may draw
+        restore_rng(ckpt["rng"][self.ctx.rank], self.generators)  # after opening the iterator, which may draw
 
     # ---- one step -------------------------------------------------------------------------------
     def _next_batch(self) -> Any:
