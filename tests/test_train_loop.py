@@ -152,3 +152,19 @@ def test_nan_loss_stops_with_step_and_term_and_keeps_last_checkpoint(tmp_path):
     assert kept["step"] == 4
     assert all(torch.isfinite(v).all() for v in kept["model"].values())
     assert not math.isnan(t.model.head[1].weight.sum().item())
+
+
+def test_precision_is_float32_on_cpu_and_bf16_is_refused_there():
+    from retouch_rl.training.trainer import autocast_dtype
+
+    cpu = torch.device("cpu")
+    assert autocast_dtype("auto", cpu) is None and autocast_dtype("fp32", cpu) is None
+    with pytest.raises(ValueError, match="bf16"):
+        autocast_dtype("bf16", cpu)
+    with pytest.raises(ValueError, match="precision"):
+        LoopConfig(total_steps=1, precision="fp16")
+
+
+def test_checkpoint_cadence_must_align_with_logging():
+    with pytest.raises(ValueError, match="multiple of log_every"):
+        LoopConfig(total_steps=10, log_every=3, ckpt_every=4)
