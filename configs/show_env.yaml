@@ -1,0 +1,7 @@
+# retouch-rl show-env: a PNG of the three views and the five tactile pads of one task.
+task: BottleGrasp     # one of retouch_rl.envs.TASKS
+setting: standard     # one of retouch_rl.envs.SETTINGS[task]
+seed: 0               # episode seed (randomization)
+expert_steps: 200     # scripted-expert control steps before the snapshot (0: the reset state)
+image_size: 224       # camera image size, pixels (the env default is 96, the paper's 224)
+out: null             # output PNG (null: show_env_<task>_<setting>.png in the working directory)

@@ -1,0 +1,71 @@
+"""Write a PNG of a task's three camera views and a tactile heat-map per finger.
+
+``retouch-rl show-env task=BottleGrasp [setting=pull seed=0 expert_steps=200 out=show.png]``:
+resets the task with ``seed``, lets the scripted expert act for ``expert_steps`` control steps
+(so the picture shows contact), then draws the wrist/front/side views and the five pads' taxel
+force norms (12 x 10 grid each, fingertip row at the top).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from omegaconf import DictConfig  # noqa: E402
+
+from retouch_rl.envs.gym_env import TactileHandEnv  # noqa: E402
+from retouch_rl.layout import builtin_layout  # noqa: E402
+from retouch_rl.schema import FINGERS, VIEWS  # noqa: E402
+
+
+def snapshot(task: str, setting: str, seed: int, expert_steps: int, image_size: int):
+    """``(images, tactile (5, 120, 3), info)`` after ``expert_steps`` expert steps from reset."""
+    env = TactileHandEnv(task, setting, render=False, image_size=image_size)
+    env.reset(seed=seed)
+    for _ in range(int(expert_steps)):
+        if env.sim.termination is not None:
+            break
+        env.step(env.expert_action())
+    images = env.images()
+    info = env._info()
+    tactile = env.sim.tactile.copy()
+    env.close()
+    return images, tactile, info
+
+
+def draw(images: dict, tactile: np.ndarray, title: str, out: Path) -> None:
+    rows, cols = builtin_layout().grid
+    norm = np.linalg.norm(tactile, axis=-1).reshape(len(FINGERS), rows, cols)
+    fig = plt.figure(figsize=(12, 6.5))
+    grid = fig.add_gridspec(2, 15, height_ratios=[1.3, 1])
+    for k, v in enumerate(VIEWS):
+        ax = fig.add_subplot(grid[0, 5 * k: 5 * k + 5])
+        ax.imshow(images[v])
+        ax.set_title(v)
+        ax.axis("off")
+    vmax = max(float(norm.max()), 1e-3)
+    for f, finger in enumerate(FINGERS):
+        ax = fig.add_subplot(grid[1, 3 * f: 3 * f + 3])
+        im = ax.imshow(norm[f], cmap="hot", vmin=0.0, vmax=vmax)
+        ax.set_title(f"{finger}: {norm[f].sum():.2f} N")
+        ax.set_xticks([])
+        ax.set_yticks([0, rows - 1], ["tip", "base"])
+    fig.colorbar(im, ax=fig.axes[-5:], fraction=0.02, label="taxel |f| (N)")
+    fig.suptitle(title)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    os.replace(tmp, out)  # atomic: a reader never sees a half-written PNG
+
+
+def main(cfg: DictConfig) -> None:
+    out = Path(cfg.out or f"show_env_{cfg.task}_{cfg.setting}.png")
+    images, tactile, info = snapshot(cfg.task, cfg.setting, int(cfg.seed), int(cfg.expert_steps), int(cfg.image_size))
+    title = f"{cfg.task} ({cfg.setting}, seed {cfg.seed}) after {cfg.expert_steps} expert steps: score {info['score']:.2f}"
+    draw(images, tactile, title, out)
+    print(f"wrote {out}")
