@@ -19,7 +19,9 @@ import torch
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy, example_inputs
 from retouch_rl.objectives.policy_loss import ReTouchLoss
-from retouch_rl.schema import REFINE_OFFSETS
+from retouch_rl.modules.flow_matching import euler_sample
+from retouch_rl.modules.refinement import build_queries, offsets_tensor
+from retouch_rl.schema import REFINE_OFFSETS, Keys
 
 
 def median_ms(fn, repeats: int, warmup: int = 3) -> float:
@@ -37,6 +39,15 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def refine_without_cache(policy: ReTouchPolicy, td, offset: int):
+    """The same refinement, recomputing every expert token at every Euler step (the baseline)."""
+    fae = policy.fae
+    state = policy.normalize_state(td[Keys.CHUNK_STATE])
+    slots = build_queries(fae.queries, td[Keys.LATENTS], offsets_tensor(offset, 1))
+    step = lambda x, t: fae(td[Keys.CONTEXT], state, td[Keys.TACTILE_WINDOW], slots, x, t).velocity  # noqa: E731
+    return euler_sample(step, td[Keys.NOISE], policy.cfg.flow_steps)
+
+
 def bench_inference(cfg: PolicyConfig, repeats: int) -> dict[str, float]:
     policy = ReTouchPolicy(cfg, deploy=True).eval()
     td = example_inputs(cfg, 1)
@@ -44,6 +55,7 @@ def bench_inference(cfg: PolicyConfig, repeats: int) -> dict[str, float]:
         policy.full_pass(td)
         full = median_ms(lambda: policy.full_pass(td), repeats)
         refine = median_ms(lambda: policy.refine(td, 8), repeats)
+        uncached = median_ms(lambda: refine_without_cache(policy, td, 8), repeats)
 
         def cycle():
             policy.full_pass(td)
@@ -51,7 +63,7 @@ def bench_inference(cfg: PolicyConfig, repeats: int) -> dict[str, float]:
                 policy.refine(td, o)
 
         cyc = median_ms(cycle, max(repeats // 2, 3))
-    return {"full": full, "refine": refine, "cycle": cyc}
+    return {"full": full, "refine": refine, "uncached": uncached, "cycle": cyc}
 
 
 def bench_train(cfg: PolicyConfig, batch: int, repeats: int) -> tuple[float, float]:
@@ -93,6 +105,8 @@ def main() -> None:
     print(f"{'measure':<34}{'value':>12}  target")
     print(f"{'full_pass median (ms)':<34}{inf['full']:>12.2f}")
     print(f"{'refine median (ms)':<34}{inf['refine']:>12.2f}")
+    print(f"{'refine without prefix cache (ms)':<34}{inf['uncached']:>12.2f}")
+    print(f"{'cached / uncached refine':<34}{inf['refine'] / inf['uncached']:>12.3f}")
     print(f"{'refine / full':<34}{inf['refine'] / inf['full']:>12.3f}  <= 0.30")
     print(f"{'cycle: full + 3 refines (ms)':<34}{inf['cycle']:>12.2f}  <= 160")
     for b in args.train_batches:
