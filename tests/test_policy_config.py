@@ -65,3 +65,15 @@ def test_invalid_config_names_the_field():
         PolicyConfig.preset("huge")
     with pytest.raises(ValueError, match="unknown PolicyConfig fields"):
         PolicyConfig.from_dict({"widht": 3})
+
+
+def test_backbone_plugs_in_through_the_protocol_and_must_match_the_experts():
+    from retouch_rl.modules.context_backbone import ContextBackbone, ScratchContextBackbone
+
+    cfg = PolicyConfig.preset("tiny")
+    backbone = ScratchContextBackbone(cfg)
+    assert isinstance(backbone, ContextBackbone)
+    assert ReTouchPolicy(cfg, backbone=backbone).backbone is backbone
+    other = ScratchContextBackbone(PolicyConfig.preset("tiny", head_dim=8))
+    with pytest.raises(ValueError, match="head_dim"):
+        ReTouchPolicy(cfg, backbone=other)
