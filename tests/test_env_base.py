@@ -128,3 +128,11 @@ def test_thumb_and_index_pads_meet_in_a_pinch(sim):
     thumb, index = sim.tactile[0].sum(0), sim.tactile[1].sum(0)
     assert thumb[2] > 1.0 and index[2] > 1.0  # both pads pressed (+z = inward normal)
     assert (np.linalg.norm(sim.tactile[0], axis=-1) > 0.01).sum() >= 3
+
+
+def test_settings_behaves_like_a_read_only_dict():
+    assert "ButtonPress" in envs.SETTINGS and "Juggling" not in envs.SETTINGS
+    assert envs.SETTINGS.get("Juggling") is None
+    assert set(envs.SETTINGS) == set(envs.registered_tasks())
+    with pytest.raises(KeyError):
+        envs.SETTINGS["Juggling"]

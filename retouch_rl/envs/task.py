@@ -107,6 +107,14 @@ class Task(ABC):
         return self.status
 
 
+class UnknownTaskError(ValueError, KeyError):
+    """An unknown or not-yet-implemented task name. A ``ValueError`` for callers, and a ``KeyError``
+    so that ``name in SETTINGS`` and ``SETTINGS.get(name)`` behave like a dict's."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
 _REGISTRY: dict[str, type[Task]] = {}
 _LOADED = False
 
@@ -144,8 +152,8 @@ def task_class(name: str) -> type[Task]:
     _load_tasks()
     if name not in _REGISTRY:
         if name in TASKS:
-            raise ValueError(f"task {name!r} is not implemented in this build; available: {list(registered_tasks())}")
-        raise ValueError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")
+            raise UnknownTaskError(f"task {name!r} is not implemented in this build; available: {list(registered_tasks())}")
+        raise UnknownTaskError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")
     return _REGISTRY[name]
 
 
@@ -164,6 +172,9 @@ class _Settings(Mapping):
 
     def __getitem__(self, name: str) -> tuple[str, ...]:
         return task_class(name).settings
+
+    def __contains__(self, name: object) -> bool:
+        return name in registered_tasks()
 
     def __iter__(self) -> Iterator[str]:
         return iter(registered_tasks())
