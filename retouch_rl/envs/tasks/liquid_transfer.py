@@ -37,9 +37,9 @@ TIP_BELOW = BULB_HALF + 2 * TUBE_HALF  # tip below the bulb centre
 CAPACITY = 1.0  # ml
 RATE = 2.5  # ml/s through a squeezed bulb
 SQUEEZE_RANGE = (40.0, 55.0)  # N on the pads, bulb threshold
-MASS_RANGE = (0.08, 0.15)  # kg
+MASS_RANGE = (0.03, 0.08)  # kg
 # Holder: a post with a square well that keeps the dropper upright, bulb resting on its top.
-HOLDER_HALF, HOLDER_TOP, WELL_HALF = 0.018, 0.105, 0.012
+HOLDER_HALF, HOLDER_TOP, WELL_HALF = 0.015, 0.105, 0.009
 # Vessels: octagonal glass walls on a base disc.
 SOURCE_R, SOURCE_H = 0.035, 0.06  # inner radius, rim height
 BEAKER_R, BEAKER_H = 0.04, 0.07
@@ -266,8 +266,6 @@ class LiquidTransfer(Task):
             return self._grasp(sim, g, hand_now, rot)
         tip = self.tip_pos(sim)
         light = np.clip(sim.proprio[6:].astype(np.float64) + LIGHT_GRIP * (CLOSE > 0), OPEN, CLOSE)
-        if self.volume <= 0.0 and np.linalg.norm((tip - d.xpos[self.source])[:2]) > 0.03:
-            light = CLOSE  # squeezing an empty dropper spills nothing: hold it firmly until the source
         squeezing = self.squeezed(sim)
         if self.volume > 0.0 and self.over_beaker(sim):
             started = self.volume < CAPACITY - 1e-6 or squeezing
