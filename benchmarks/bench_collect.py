@@ -5,7 +5,8 @@
 The same collector ``retouch-rl collect`` builds (``Collector`` for 1 worker, ``MultiSyncCollector``
 with one env process per worker otherwise), rendering all three views, playing the scripted
 expert. Steps/s exclude the first batch (process start-up and MuJoCo compile); the start-up time
-is printed apart. Also prints the bytes per stored step at this image size.
+is printed apart, and the rate is taken from the third batch on (over the time since the
+second arrived), so a worker running one batch ahead does not inflate it. Also prints the bytes per stored step at this image size.
 """
 from __future__ import annotations
 
@@ -27,14 +28,16 @@ def rate(task: str, workers: int, frames: int, image_size: int, per_worker_batch
            for w in range(workers)]
     t0 = time.perf_counter()
     collector = make_collector(fns, per_worker_batch)
-    it = iter(collector)
-    next(it)
-    startup = time.perf_counter() - t0
-    t1, done = time.perf_counter(), 0
-    while done < frames:
-        done += next(it).numel()
-    steps_per_s = done / (time.perf_counter() - t1)
+    arrivals, sizes = [], []
+    for batch in collector:  # arrival time of every batch; the first includes start-up
+        arrivals.append(time.perf_counter())
+        sizes.append(batch.numel())
+        if sum(sizes[1:]) >= frames and len(sizes) >= 3:
+            break
     collector.shutdown()
+    startup = arrivals[0] - t0
+    # steady state: batches 2.. over the time since batch 1 arrived (a worker may run one batch ahead)
+    steps_per_s = sum(sizes[2:]) / (arrivals[-1] - arrivals[1])
     return steps_per_s, startup
 
 
@@ -43,7 +46,7 @@ def main() -> None:
     p.add_argument("--task", default="ButtonPress")
     p.add_argument("--frames", type=int, default=600)
     p.add_argument("--image-size", type=int, default=96)
-    p.add_argument("--batch", type=int, default=100, help="env steps per worker per collector batch")
+    p.add_argument("--batch", type=int, default=50, help="env steps per worker per collector batch")
     args = p.parse_args()
     torch.set_num_threads(1)
     rows = [(w, *rate(args.task, w, args.frames, args.image_size, args.batch)) for w in (1, 2)]
