@@ -118,7 +118,9 @@ class ReTouchLoss(LossModule):
         else:
             out["loss_act_hid"] = out["loss_align"] = zero
 
-        out["loss_update"] = self._update_loss(td, context, state, fore.latents, hind_latents, x_t, t, target, mask) if sw.update else zero
+        out["loss_update"] = zero
+        if sw.update:
+            out["loss_update"] = self._update_loss(td, context, state, fore.latents, hind_latents, x_t, t, target, mask)
         if sw.aux_force_queries:
             future = self._get(td, "future_tactile", (HORIZON, *TACTILE_FRAME))
             err = (fore.aux - force_targets(future, p.fae.tactile)).pow(2).mean(-1)
