@@ -183,11 +183,21 @@ def main(cfg: DictConfig) -> None:
     state = fmt.read_json(state_path, "collection state") if state_path.exists() else {}
     total = len(tasks) * int(cfg.episodes)
     done = sum(min(sum(1 for e in _stored(writer) if e["task"] == t and e["setting"] == cfg.setting), int(cfg.episodes)) for t in tasks)
+    summary, failures = {}, []
     with tqdm(total=total, initial=done, desc="episodes", unit="ep", disable=not cfg.progress) as bar:
-        summary = {t: collect_task(cfg, writer, t, state, bar) for t in tasks}
+        for t in tasks:
+            try:
+                summary[t] = collect_task(cfg, writer, t, state, bar)
+            except RuntimeError as e:  # one weak expert must not cost the other tasks their demos
+                failures.append(str(e))
+                summary[t] = state.get(f"{t}/{cfg.setting}", {"attempts": 0, "rejected": 0})
+    if not any(writer.episodes_dir.glob("ep_*")):
+        raise RuntimeError("collect: no successful episode was stored; " + " | ".join(failures))
     ds = finalize_dataset(out, test_fraction=float(cfg.test_fraction), seed=int(cfg.seed))
     print(f"dataset {out}: {len(ds)} episodes, {ds.num_steps} steps, {ds.bytes_on_disk() / max(ds.num_steps, 1):.0f} bytes/step")
     for t, st in summary.items():
         rate = f", {st['steps_per_s']:.0f} expert steps/s" if "steps_per_s" in st else ""
         print(f"  {t:18s} attempts {st['attempts']}, rejected {st['rejected']}{rate}")
     print(f"  split {ds.split_id}: {len(ds.split.train)} train / {len(ds.split.test)} test")
+    if failures:
+        raise RuntimeError("collect: incomplete tasks (rerun to resume): " + " | ".join(failures))
