@@ -113,3 +113,14 @@ def test_refine_names_the_missing_state_and_bad_offsets(policy):
         policy.refine(td, 4)
     with pytest.raises(ValueError, match="offset"):
         policy.refine(_chunk_start(policy, batch=1), 16)
+
+
+def test_refinement_operator_module_matches_policy_refine(policy):
+    td = _chunk_start(policy, seed=6)
+    operator = policy.refinement_operator()
+    state = policy.normalize_state(td[Keys.CHUNK_STATE])
+    with torch.no_grad():
+        latents, chunk = operator(td[Keys.CONTEXT], state, td[Keys.TACTILE_WINDOW], td[Keys.LATENTS], 8, td[Keys.NOISE])
+        out = policy.refine(td.clone(), 8)
+    assert torch.equal(out[Keys.LATENTS], latents)
+    assert torch.equal(out[Keys.CHUNK], policy.denormalize_actions(chunk))

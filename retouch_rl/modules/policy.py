@@ -214,7 +214,7 @@ class ReTouchPolicy(TensorDictModuleBase):
         return td
 
     def refinement_operator(self) -> RefinementOperator:
-        """The FAE-only refinement as a TensorDict module (normalized units)."""
+        """The FAE-only refinement operator as a tensor-level module (normalized units)."""
         return RefinementOperator(self.fae, self.cfg.flow_steps)
 
     # --- carried state for a TorchRL collector -----------------------------------------------------

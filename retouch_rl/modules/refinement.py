@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import TensorDictModuleBase
+from torch import nn
 
 from retouch_rl.modules.action_expert import ActionExpert
 from retouch_rl.modules.flow_matching import euler_sample
-from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT, Keys
+from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT
 
 
 def offsets_tensor(offset: int | torch.Tensor, batch: int) -> torch.Tensor:
@@ -79,25 +79,18 @@ def refine_chunk(
     return new_latents, chunk
 
 
-class RefinementOperator(TensorDictModuleBase):
-    """``refine_chunk`` with TensorDict keys, in normalized units (the policy adds (de)normalization).
+class RefinementOperator(nn.Module):
+    """``refine_chunk`` as a module over the FAE (shares its parameters), in normalized units.
 
-    Reads ``Keys.CONTEXT``, ``Keys.CHUNK_STATE`` (normalized), ``Keys.TACTILE_WINDOW``, ``Keys.LATENTS``,
-    ``Keys.NOISE``; writes ``Keys.LATENTS`` and ``Keys.CHUNK`` (normalized).
+    ``forward(context, state (B, 18) normalized, window (B, 10, 5, 120, 3), latents (B, S, D) | None,
+    offset int | (B,), noise (B, 16, 18), update_latents=True) -> (latents (B, S, D), chunk (B, 16, 18))``.
+    ``ReTouchPolicy.refine`` is the TensorDict-level call, with (de)normalization.
     """
 
     def __init__(self, fae: ActionExpert, steps: int) -> None:
         super().__init__()
-        self.in_keys = [Keys.CONTEXT, Keys.CHUNK_STATE, Keys.TACTILE_WINDOW, Keys.LATENTS, Keys.NOISE]
-        self.out_keys = [Keys.LATENTS, Keys.CHUNK]
         self.fae, self.steps = fae, steps
 
-    def forward(self, td: TensorDict, offset: int | torch.Tensor = 0, update_latents: bool = True) -> TensorDict:
-        batch = td.batch_size[0]
-        latents, chunk = refine_chunk(
-            self.fae, td.get(Keys.CONTEXT), td.get(Keys.CHUNK_STATE), td.get(Keys.TACTILE_WINDOW, None),
-            td.get(Keys.LATENTS), offsets_tensor(offset, batch), td.get(Keys.NOISE), self.steps, update_latents,
-        )
-        td.set(Keys.LATENTS, latents)
-        td.set(Keys.CHUNK, chunk)
-        return td
+    def forward(self, context, state, window, latents, offset, noise, update_latents: bool = True):
+        offset = offsets_tensor(offset, state.shape[0])
+        return refine_chunk(self.fae, context, state, window, latents, offset, noise, self.steps, update_latents)
