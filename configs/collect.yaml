@@ -7,7 +7,7 @@ out: null             # dataset folder (created; an existing one is resumed)
 image_size: 96        # camera images, pixels (224 in the paper)
 num_workers: auto     # env processes (auto: min(2, cpu count)); 1 runs in this process
 frames_per_batch: 200 # env steps per worker per collector batch
-max_attempts_factor: 5  # give up on a task after factor * episodes + 10 finished attempts
+max_attempts_factor: 5  # give up on a task after factor * (episodes still missing) + 10 attempts in one run
 test_fraction: 0.1111111111111111  # held-out share (the paper's 100 of 900)
 seed: 0
 progress: true

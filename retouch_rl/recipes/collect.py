@@ -15,6 +15,7 @@ from __future__ import annotations
 import functools
 import os
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,7 @@ def resolve_workers(num_workers) -> int:
 
 def round_seed(seed: int, task_id: int, setting: str, rnd: int, worker: int) -> int:
     """Env seed of one worker in one collection run: runs never replay each other's episodes."""
-    ss = np.random.SeedSequence([seed, task_id, sum(map(ord, setting)), rnd, worker])
+    ss = np.random.SeedSequence([seed, task_id, zlib.crc32(setting.encode()), rnd, worker])
     return int(ss.generate_state(1)[0] % (2**31))
 
 
@@ -131,13 +132,14 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
     ]
     collector = make_collector(env_fns, int(cfg.frames_per_batch))
     cutter = TrajectoryCutter(VIEWS)
-    max_attempts = int(cfg.max_attempts_factor) * int(cfg.episodes) + 10
-    kept, scores, t0, steps = 0, [], time.time(), 0
+    max_attempts = int(cfg.max_attempts_factor) * need + 10  # per run, so a resumed run gets a fresh budget
+    kept, attempts, scores, t0, steps = 0, 0, [], time.time(), 0
     try:
         for batch in collector:
             steps += batch.numel()
             for w, ep, score, success, text in cutter.feed(batch):
                 st["attempts"] += 1
+                attempts += 1
                 scores.append(score)
                 if success and kept < need:
                     writer.write(ep, task=task, success=True, score=score, setting=cfg.setting,
@@ -151,10 +153,10 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                             mean_score=f"{np.mean(scores):.2f}" if scores else "-")
             if kept >= need:
                 break
-            if st["attempts"] >= max_attempts:
+            if attempts >= max_attempts:
                 raise RuntimeError(
-                    f"collect: {task}/{cfg.setting}: stopped after {st['attempts']} expert attempts "
-                    f"({st['rejected']} failed); {have + kept} of {cfg.episodes} episodes stored. "
+                    f"collect: {task}/{cfg.setting}: stopped after {attempts} expert attempts in this run "
+                    f"({st['rejected']} failed in all runs); {have + kept} of {cfg.episodes} episodes stored. "
                     "Raise max_attempts_factor or fix the expert; rerunning resumes"
                 )
     finally:
