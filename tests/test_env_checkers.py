@@ -45,3 +45,31 @@ def test_env_seed_fixes_the_episodes():
     assert torch.equal(ra["next", Keys.PROPRIO], rb["next", Keys.PROPRIO])
     c = envs.make_env("ButtonPress", render=False, seed=6, expert_labels=True)
     assert not torch.equal(c.rollout(5, envs.expert_policy())[Keys.EXPERT_ACTION], ra[Keys.EXPERT_ACTION])
+
+
+def test_rendering_falls_back_to_the_other_backend(tmp_path):
+    """With MUJOCO_GL naming a backend that cannot start here, the renderer still produces images."""
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent(
+        """
+        import numpy as np
+        from retouch_rl.envs.render import MultiViewRenderer, _make_context
+        from retouch_rl.envs.sim import TactileHandSim
+        sim = TactileHandSim("ButtonPress")
+        sim.reset(0)
+        r = MultiViewRenderer(sim.model, 32)
+        img = r.render(sim.data)["front"]
+        assert img.shape == (32, 32, 3) and img.std() > 1.0
+        print("backend", r.backend)
+        """
+    )
+    env = {"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa", "PATH": "/usr/bin:/bin"}
+    import os
+
+    env["PYTHONPATH"] = os.pathsep.join(sys.path)
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "backend" in res.stdout

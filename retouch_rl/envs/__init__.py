@@ -5,9 +5,7 @@ env; ``gymnasium.make("retouch_rl/<Task>-v0")`` a gymnasium one. ``TASKS`` lists
 names (task-id order), ``SETTINGS[task]`` the valid settings of each implemented task. Adding a
 task is one file under ``retouch_rl/envs/tasks/`` (see ``docs/envs.md``).
 """
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless; render.py falls back to OSMesa
+from retouch_rl.envs.gl_backend import BACKEND as GL_BACKEND  # first: before anything imports mujoco
 
 import gymnasium as _gym  # noqa: E402
 

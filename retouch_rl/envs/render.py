@@ -1,41 +1,30 @@
-"""Headless offscreen rendering of the three views, EGL first with a fallback to OSMesa.
+"""Headless offscreen rendering of named cameras (the backend is chosen in ``gl_backend.py``).
 
-``MUJOCO_GL`` picks the first backend to try (default ``egl``). If its context cannot be created,
-the other one is tried; if both fail the error names both causes. Shadows and multisampling are off
-in the scene (see ``scene.py``), which is what makes three 96x96 views cheap on llvmpipe.
+EGL is preferred, OSMesa the fallback when EGL's library is missing; a backend whose context
+cannot be created raises an error naming the other one. Shadows and multisampling are off in the
+scene (``scene.py``): that is what makes three 96x96 views cheap on llvmpipe.
 """
 from __future__ import annotations
 
 import importlib
-import os
 
-# llvmpipe's rasterizer threads cost more than they give for three small views, and collectors
-# run one env per core: render in the calling thread (measured 133 vs 80 frames/s with 2 threads).
-os.environ.setdefault("LP_NUM_THREADS", "0")
+from retouch_rl.envs.gl_backend import BACKEND, BACKENDS  # noqa: F401  (sets MUJOCO_GL first)
 
 import mujoco  # noqa: E402
-import numpy as np
+import numpy as np  # noqa: E402
 
 from retouch_rl.schema import VIEWS  # noqa: E402
 
-_BACKENDS = ("egl", "osmesa")
-
 
 def _make_context(width: int, height: int):
-    first = os.environ.get("MUJOCO_GL", "egl").lower()
-    order = [first] + [b for b in _BACKENDS if b != first] if first in _BACKENDS else list(_BACKENDS)
-    errors = []
-    for backend in order:
-        try:
-            if backend == "osmesa":
-                os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-            module = importlib.import_module(f"mujoco.{backend}")
-            ctx = module.GLContext(width, height)
-            ctx.make_current()
-            return ctx, backend
-        except Exception as e:  # noqa: BLE001 - any backend failure means: try the next one
-            errors.append(f"{backend}: {type(e).__name__}: {e}")
-    raise RuntimeError("no headless OpenGL backend works; tried " + "; ".join(errors))
+    try:
+        ctx = importlib.import_module(f"mujoco.{BACKEND}").GLContext(width, height)
+        ctx.make_current()
+        return ctx, BACKEND
+    except Exception as e:  # noqa: BLE001 - report any backend failure with the way out
+        other = next(b for b in BACKENDS if b != BACKEND)
+        raise RuntimeError(f"headless rendering with {BACKEND} failed ({type(e).__name__}: {e}); "
+                           f"try MUJOCO_GL={other}") from e
 
 
 class MultiViewRenderer:
