@@ -81,6 +81,15 @@ def test_a_diverging_simulation_ends_as_unstable(sim):
     assert sim.termination == "unstable"
 
 
+def test_gym_info_reports_the_termination_with_the_credit_earned():
+    env = TactileHandEnv("ButtonPress", render=False)
+    env.reset(seed=0)
+    env.sim.data.qvel[env.sim.dof_adr[0]] = np.nan
+    _, reward, terminated, truncated, info = env.step(HOME.astype(np.float32))
+    assert terminated and not truncated and reward == 0.0
+    assert info["termination"] == "unstable" and info["final_score"] == 0.0
+
+
 def test_a_force_breach_is_a_protective_stop():
     s = TactileHandSim("ButtonPress", cfg=SimConfig(max_contact_force=0.5))
     s.reset(0)

@@ -72,6 +72,19 @@ def test_the_expert_grasps_lifts_and_holds(sim):
     assert (np.abs(sim.tactile[..., 2]).sum(-1) > 0.1).sum() >= 2  # the grip is felt on several pads
 
 
+def test_the_expert_regrasps_a_bottle_moved_out_of_its_hand(sim):
+    """Closed loop (DAgger-style): mid-approach the bottle is moved elsewhere; the expert follows."""
+    sim.reset(5)
+    for _ in range(120):
+        sim.step(sim.expert_action())
+    adr = sim.task.qadr
+    sim.data.qpos[adr: adr + 7] = [0.5, 0.06, HALF_HEIGHT, 1, 0, 0, 0]
+    sim.data.qvel[sim.model.jnt_dofadr[sim.joint_id("bottle")]:][:6] = 0.0
+    mujoco.mj_forward(sim.model, sim.data)
+    _run_expert(sim)
+    assert sim.status.credit == 1.0
+
+
 def test_pull_dislodges_the_bottle_and_the_expert_recovers():
     s = TactileHandSim("BottleGrasp", setting="pull")
     s.reset(0)
