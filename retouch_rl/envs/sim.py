@@ -7,6 +7,7 @@ leaving the workspace, and the timeout. The gymnasium and TorchRL envs wrap it.
 """
 from __future__ import annotations
 
+import logging
 from collections import deque
 
 import mujoco
@@ -19,6 +20,18 @@ from retouch_rl.envs.scene import build_model
 from retouch_rl.envs.tactile import TaxelForceReader
 from retouch_rl.envs.task import Task, TaskStatus, make_task
 from retouch_rl.schema import HISTORY, STATE_DIM, TACTILE_FRAME
+
+log = logging.getLogger(__name__)
+
+
+def _log_mujoco_warning(message: str) -> None:
+    log.warning("MuJoCo: %s", message.strip())
+
+
+# MuJoCo's default warning handler prints and appends to MUJOCO_LOG.TXT in the working directory;
+# route warnings to Python logging instead (instability is reported as termination="unstable").
+if mujoco.get_mju_user_warning() is None:
+    mujoco.set_mju_user_warning(_log_mujoco_warning)
 
 _SENSOR_OFF = int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
 _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL)
