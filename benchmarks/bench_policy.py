@@ -5,11 +5,14 @@
 
 Prints one table. The ratio refine/full comes from the same run (target <= 0.30); a control cycle
 is one full pass + three refinements (target <= 160 ms). Training-step rows report the median time
-of a forward+backward+AdamW step and the peak resident memory growth during those steps.
+of a forward+backward+AdamW step and the peak resident memory growth during those steps. The
+machine's 1-minute load average is printed: other processes on the cores inflate absolute times
+(the ratio, measured in one run, is far less sensitive).
 """
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import statistics
 import time
@@ -100,7 +103,8 @@ def main() -> None:
     policy = ReTouchPolicy(cfg)
     n_deploy = sum(p.numel() for k, p in policy.named_parameters() if not k.startswith(("hae.", "projector.")))
     inf = bench_inference(cfg, args.repeats)
-    print(f"preset={args.preset} variant={args.variant} threads={args.threads} batch=1 "
+    load = os.getloadavg()[0]
+    print(f"preset={args.preset} variant={args.variant} threads={args.threads} batch=1 load_avg_1min={load:.1f} "
           f"params(train)={sum(p.numel() for p in policy.parameters()) / 1e6:.2f}M params(deploy)={n_deploy / 1e6:.2f}M")
     print(f"{'measure':<34}{'value':>12}  target")
     print(f"{'full_pass median (ms)':<34}{inf['full']:>12.2f}")
