@@ -77,3 +77,18 @@ def test_backbone_plugs_in_through_the_protocol_and_must_match_the_experts():
     other = ScratchContextBackbone(PolicyConfig.preset("tiny", head_dim=8))
     with pytest.raises(ValueError, match="head_dim"):
         ReTouchPolicy(cfg, backbone=other)
+
+
+def test_backbone_as_a_tensordict_module_writes_the_cache():
+    from retouch_rl.modules.context_backbone import ScratchContextBackbone
+    from retouch_rl.modules.policy import example_inputs
+    from retouch_rl.schema import Keys
+
+    cfg = PolicyConfig.preset("tiny")
+    backbone = ScratchContextBackbone(cfg)
+    td = backbone(example_inputs(cfg, batch=2))
+    assert backbone.out_keys == [Keys.CONTEXT]
+    ctx = td[Keys.CONTEXT]
+    assert ctx["k"].shape == (2, cfg.num_layers, cfg.kv_heads, cfg.context_len, cfg.head_dim)
+    assert ctx["valid"].shape == (2, cfg.context_len) and ctx["valid"][:, : 3 * cfg.tokens_per_view].all()
+    assert not ctx["valid"].all()  # the short instruction leaves padded byte patches
