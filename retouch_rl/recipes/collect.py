@@ -161,8 +161,7 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                 )
     finally:
         collector.shutdown()
-    st["steps_per_s"] = steps / max(time.time() - t0, 1e-9)
-    return st
+    return {**st, "steps_per_s": steps / max(time.time() - t0, 1e-9)}  # the rate is not collection state
 
 
 def _stored(writer: EpisodeWriter) -> list[dict]:

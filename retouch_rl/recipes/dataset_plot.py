@@ -34,7 +34,7 @@ def plot_task(ds: DemoDataset, task: str, episodes: list[int], path: Path, thres
             ax.axvline(t[onset], color="k", ls="--", lw=1, label=f"contact onset ({t[onset]:.2f} s)")
         ax.set_title(f"{task} - episode {e} (score {ds.episodes[e].score:.2f})", fontsize=9)
         ax.set_ylabel("|sum f| (N)")
-        ax.legend(fontsize=7, ncol=3, loc="upper left")
+        ax.legend(fontsize=7, ncol=3, loc="best")
     axes[-1, 0].set_xlabel("time (s)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
