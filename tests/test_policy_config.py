@@ -86,7 +86,8 @@ def test_backbone_as_a_tensordict_module_writes_the_cache():
 
     cfg = PolicyConfig.preset("tiny")
     backbone = ScratchContextBackbone(cfg)
-    td = backbone(example_inputs(cfg, batch=2))
+    td = example_inputs(cfg, batch=2)
+    td.set_non_tensor(Keys.INSTRUCTION, "wipe")
     assert backbone.out_keys == [Keys.CONTEXT]
     ctx = td[Keys.CONTEXT]
     assert ctx["k"].shape == (2, cfg.num_layers, cfg.kv_heads, cfg.context_len, cfg.head_dim)
