@@ -102,3 +102,24 @@ def test_video_export_round_trips_losslessly(exported, tmp_path):
     for e in range(len(ds)):
         for v in ds.meta.views:
             assert (np.asarray(back.arrays(e)[f"images/{v}"]) == np.asarray(ds.arrays(e)[f"images/{v}"])).all(), (e, v)
+
+
+def test_a_recording_without_retouch_metadata_imports_with_defaults(exported, tmp_path):
+    import shutil
+
+    ds, out = exported
+    plain = tmp_path / "plain"
+    shutil.copytree(out, plain)
+    info = json.loads((plain / "meta" / "info.json").read_text())
+    del info["retouch_rl"]
+    (plain / "meta" / "info.json").write_text(json.dumps(info))
+    for f in (plain / "meta" / "episodes").rglob("*.parquet"):
+        t = pq.read_table(f)
+        pq.write_table(t.select([c for c in t.column_names if not c.startswith("retouch_rl/")]), f)
+    back = import_lerobot(plain, tmp_path / "back")
+    texts = [ds.meta.instructions[t] for t in ds.meta.tasks]
+    assert back.meta.tasks == tuple(texts)  # no short names: the task text names the task
+    assert back.meta.episode_lengths == ds.meta.episode_lengths
+    assert all(e.success and e.setting == "standard" for e in back.episodes)
+    assert (np.asarray(back.arrays(2)["tactile"]) == np.asarray(ds.arrays(2)["tactile"])).all()
+    assert len(back.split.train) + len(back.split.test) == len(ds)
