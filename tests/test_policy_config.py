@@ -88,6 +88,7 @@ def test_backbone_as_a_tensordict_module_writes_the_cache():
     backbone = ScratchContextBackbone(cfg)
     td = example_inputs(cfg, batch=2)
     td.set_non_tensor(Keys.INSTRUCTION, "wipe")
+    td = backbone(td)
     assert backbone.out_keys == [Keys.CONTEXT]
     ctx = td[Keys.CONTEXT]
     assert ctx["k"].shape == (2, cfg.num_layers, cfg.kv_heads, cfg.context_len, cfg.head_dim)
