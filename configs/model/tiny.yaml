@@ -1,4 +1,4 @@
-# Policy size preset `tiny`: for tests (about 0.4M parameters, 32x32 images).
+# Policy size preset `tiny`: for tests (about 0.14M parameters, 32x32 images).
 # Every field of retouch_rl.modules.configuration.PolicyConfig; a test checks it equals the preset.
 name: tiny
 views: [wrist, front, side]
