@@ -63,10 +63,11 @@ class DemoDataset:
     Args:
         root: the dataset folder.
         layout: the model's tactile layout; a dataset recorded with another layout is rejected.
-        max_open_episodes: episodes whose memmaps stay open at once (an LRU bounds file handles).
+        max_open_episodes: episodes whose memmaps stay open at once (an LRU bounds file handles;
+            default: what half the process's open-file limit allows, at most 512).
     """
 
-    def __init__(self, root: str | Path, *, layout: TactileLayout | None = None, max_open_episodes: int = 512) -> None:
+    def __init__(self, root: str | Path, *, layout: TactileLayout | None = None, max_open_episodes: int | None = None) -> None:
         if root is None or str(root) == "":
             raise ValueError("dataset root: expected a folder path, got none")
         self.root = Path(root)
@@ -92,6 +93,8 @@ class DemoDataset:
         if layout is not None:
             self.check_layout(layout)
         self._open: OrderedDict[int, dict[str, np.memmap]] = OrderedDict()
+        if max_open_episodes is None:  # every mapped file holds a descriptor
+            max_open_episodes = min(512, _fd_limit() // (2 * len(fmt.step_fields(self.meta.views))))
         self._max_open = max(1, int(max_open_episodes))
         self._split: Split | None = None
         self._stats: DatasetStats | None = None
@@ -265,6 +268,15 @@ def _check_finite(ep: EpisodeInfo, maps: dict[str, np.ndarray]) -> None:
         bad = int((~np.isfinite(maps[name])).sum())
         if bad:
             raise ValueError(f"{fmt.field_file(ep.path, name)}: {bad} NaN/inf values in stored {name} of episode {ep.index}")
+
+
+def _fd_limit() -> int:
+    try:
+        import resource
+
+        return int(resource.getrlimit(resource.RLIMIT_NOFILE)[0])
+    except (ImportError, ValueError, OSError):
+        return 1024
 
 
 def _try_write(path: Path, data: dict) -> None:
