@@ -1,0 +1,109 @@
+"""The multi-rate policy under TorchRL 0.14's collectors: 1 and 2 workers, loopback, weight sync, crashes."""
+import importlib.util
+import os
+import signal
+import time
+
+import pytest
+import torch
+
+from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, WorkerCrash, make_collector
+from retouch_rl.collectors.latency import LatencyConfig
+from retouch_rl.collectors.multirate_policy import MultiRatePolicy
+from retouch_rl.modules.configuration import PolicyConfig
+from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.schema import HORIZON, Keys
+
+ENV = EnvConfig(task="ButtonPress", render=True, image_size=32)
+
+
+def multirate(seed=0):
+    torch.manual_seed(seed)
+    return MultiRatePolicy(ReTouchPolicy(PolicyConfig.preset("tiny")).eval(), "blocking",
+                           latency=LatencyConfig.preset("paper"))
+
+
+def collect(kind, workers, batches, frames, after_first=None):
+    policy = multirate()
+    c = make_collector(CollectorConfig(kind=kind, num_workers=workers, frames_per_batch=frames,
+                                       total_frames=frames * batches), ENV, policy)
+    out = []
+    try:
+        for i, batch in enumerate(c):
+            out.append(batch.clone())
+            if i == 0 and after_first is not None:
+                after_first(policy, c)
+    finally:
+        c.shutdown()
+    return out
+
+
+def test_single_collector_runs_the_multirate_policy_with_primed_state():
+    (batch,) = collect("single", 1, 1, 24)
+    assert batch.batch_size == (24,)
+    assert batch[Keys.PHASE][:8].tolist() == [0, 0, 0, 1, 2, 3, 4, 4]  # 3-step full pass, 1-step refine
+    assert batch[Keys.CHUNK].shape == (24, HORIZON, 18) and ("next", Keys.PHASE) in batch.keys(True)
+
+
+def make_chunks_constant(policy, collector):
+    """A weight update the workers can be seen to receive: every chunk becomes 0.3 rad."""
+    policy.policy.action_mean.fill_(0.3)
+    policy.policy.action_std.fill_(1e-6)
+    collector.sync_weights()
+
+
+def test_two_worker_sync_collector_syncs_weights_and_names_a_killed_worker():
+    policy = multirate()
+    c = make_collector(CollectorConfig(kind="multi_sync", num_workers=2, frames_per_batch=52, seed=7), ENV, policy)
+    try:
+        it = iter(c)
+        first = next(it).clone()
+        assert first.batch_size == (2, 26)
+        assert not torch.allclose(first[Keys.CHUNK][:, -1], torch.full((2, HORIZON, 18), 0.3), atol=1e-3)
+        make_chunks_constant(policy, c)
+        last = next(it)
+        # 26 steps after the update (a blocking chunk takes 22) each worker has a chunk from the new weights
+        torch.testing.assert_close(last[Keys.CHUNK][:, -1], torch.full((2, HORIZON, 18), 0.3), atol=1e-3, rtol=0)
+        os.kill(c.procs[1].pid, signal.SIGKILL)  # a hard crash of worker 1
+        start = time.monotonic()
+        with pytest.raises(WorkerCrash, match=r"worker 1 \(env seed 8\) crashed"):
+            next(it)
+        assert time.monotonic() - start < 30
+    finally:
+        c.shutdown()
+
+
+@pytest.mark.slow
+def test_two_worker_async_collector_yields_one_worker_batches():
+    batches = collect("multi_async", 2, 2, 20)
+    assert all(b.batch_size == (20,) for b in batches)
+    assert batches[0][Keys.PHASE][:4].tolist() == [0, 0, 0, 1]
+
+
+def test_distributed_collector_on_loopback_syncs_weights():
+    first, last = collect("distributed", 2, 2, 52, after_first=make_chunks_constant)
+    assert first.batch_size == (2, 26)
+    torch.testing.assert_close(last[Keys.CHUNK][:, -1], torch.full((2, HORIZON, 18), 0.3), atol=1e-3, rtol=0)
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is an optional extra (retouch-rl[distributed])")
+def test_ray_collector_on_a_local_cluster():
+    first, *_ = collect("ray", 2, 2, 40)
+    assert first.numel() == 40 and (Keys.POLICY, "phase") in first.keys(True)
+
+
+def test_worker_crash_names_the_worker_and_its_seed_instead_of_hanging():
+    policy = multirate()
+    start = time.monotonic()
+    with pytest.raises(WorkerCrash, match=r"worker 0 \(env seed 10\) crashed.*not_a_setting"):
+        c = make_collector(CollectorConfig(kind="multi_sync", num_workers=1, frames_per_batch=20, seed=10),
+                           EnvConfig(task="ButtonPress", setting="not_a_setting"), policy)
+        c.shutdown()
+    assert time.monotonic() - start < 60
+
+
+def test_collector_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="collector.kind"):
+        CollectorConfig(kind="threads")
+    with pytest.raises(ValueError, match="collector.num_workers"):
+        CollectorConfig(kind="single", num_workers=2)
