@@ -189,8 +189,10 @@ def _add_hand(spec: mujoco.MjSpec, hand, cfg: SimConfig) -> None:
     mount = pivot.add_body(name="thumb_mount", pos=[0, THUMB_OFFSET, 0],
                            quat=list(frame_quat(x_axis=(0, -1, 0), z_axis=(0, 0, 1))))
     _add_finger(spec, mount, "thumb", ("thumb_mcp", "thumb_ip"), cfg)
-    cam = hand.add_camera(name="wrist", pos=[0.07, 0.0, 0.0], fovy=80.0)
-    cam.quat = list(look_at_quat([0.07, 0, 0.0], [0.03, 0, 0.25], up=(1.0, 0.0, 0.0)))
+    # Wrist camera: out on the palmar side near the wrist, looking along the fingers past the palm.
+    cam_pos = [0.09, 0.0, 0.0]
+    cam = hand.add_camera(name="wrist", pos=cam_pos, fovy=80.0)
+    cam.quat = list(look_at_quat(cam_pos, [0.06, 0, 0.3], up=(1.0, 0.0, 0.0)))
 
 
 def _add_actuators(spec: mujoco.MjSpec) -> None:
