@@ -119,3 +119,16 @@ def test_taxels_follow_the_layout_order(sim):
 def test_every_finger_has_a_120_taxel_pad(sim):
     frame = sim.reader.read(sim.data)
     assert frame.shape == (5, 120, 3) and frame.dtype == np.float32
+
+
+def test_several_contacts_are_spread_around_their_own_points(sim):
+    pad = sim.reader.pads[FINGERS.index("index")]
+    pos = pad.taxel_pos
+    tip, base = pos[5], pos[115]  # a taxel in row 0 and one in row 11
+    depth = np.full(120, 1e-4)
+    w = sim.reader._weights(pos, depth, np.stack([tip, base]))
+    assert np.allclose(w.sum(1), 1.0)
+    assert w[0].argmax() == 5 and w[1].argmax() == 115
+    # No taxel has depth: the Gaussian alone still places the force and conserves it.
+    w0 = sim.reader._weights(pos, np.zeros(120), np.stack([tip]))
+    assert np.isclose(w0.sum(), 1.0) and w0[0].argmax() == 5
