@@ -145,3 +145,14 @@ def test_settings_behaves_like_a_read_only_dict():
     assert set(envs.SETTINGS) == set(envs.registered_tasks())
     with pytest.raises(KeyError):
         envs.SETTINGS["Juggling"]
+
+
+def test_the_control_rate_is_configurable():
+    env = envs.make_env("ButtonPress", render=False, substeps=5)
+    assert env.control_dt == pytest.approx(0.01)
+    sim = env.envs[0].sim
+    assert sim.max_steps == 6000  # 60 s at 100 Hz
+    env.reset()
+    t0 = sim.time
+    env.rand_step()
+    assert sim.time - t0 == pytest.approx(0.01)
