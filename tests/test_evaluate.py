@@ -108,3 +108,30 @@ def test_score_table_has_tasks_as_columns_percent_and_macro_average(tmp_path):
     assert lines[3] == "| ReTouch | pull | - | 50.0 | 50.0 |"
     md, js = t.save(tmp_path)
     assert json.loads(js.read_text())["macro"]["pull"] == 0.5 and md.read_text().startswith("| policy")
+
+
+def test_evaluate_policy_expert_scores_rollouts_and_writes_table_and_video(tmp_path, capsys):
+    from retouch_rl.recipes import evaluate
+
+    cfg = OmegaConf.load("configs/evaluate.yaml")
+    cfg.policy, cfg.tasks, cfg.rollouts, cfg.videos, cfg.image_size = "expert", "ButtonPress", 2, 1, 32
+    cfg.out_dir = str(tmp_path)
+    evaluate.main(cfg)
+    scores = json.loads((tmp_path / "scores.json").read_text())
+    values = scores["scores"]["standard"]["ButtonPress"]
+    assert len(values) == 2 and all(0.0 <= v <= 1.0 for v in values)
+    assert scores["macro"]["standard"] == pytest.approx(sum(values) / 2)
+    assert "| expert | standard |" in capsys.readouterr().out
+    (video,) = (tmp_path / "videos").glob("*.mp4")
+    assert video.stat().st_size > 1000
+
+
+def test_evaluate_rejects_a_variant_that_cannot_run_the_schedule(tmp_path):
+    from retouch_rl.recipes import evaluate
+
+    policy = ReTouchPolicy(PolicyConfig.preset("tiny", variant="no_future_tactile"))
+    export = policy.export_deployable(tmp_path / "policy.safetensors")
+    cfg = OmegaConf.load("configs/evaluate.yaml")
+    cfg.checkpoint, cfg.schedule, cfg.tasks, cfg.out_dir = str(export), "fixed_latents", "ButtonPress", str(tmp_path)
+    with pytest.raises(ValueError, match="fixed_latents.*no_future_tactile"):
+        evaluate.main(cfg)

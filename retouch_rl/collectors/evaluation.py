@@ -127,3 +127,62 @@ class ScoreTable:
             paths.append(path)
         return paths[0], paths[1]
 
+
+
+@dataclass
+class EvalPlan:
+    """What to roll out: ``{setting: [tasks]}``, how many seeded rollouts, videos and sizes."""
+
+    plan: dict[str, list[str]]
+    rollouts: int = 20
+    seed: int = 0
+    image_size: int = 96
+    videos: int = 2  # per (setting, task), the first rollouts
+    max_steps: int | None = None  # None: the task's timeout
+    out_dir: str | Path = "eval"
+
+
+def evaluate(
+    make_policy: Callable[[], Callable],
+    plan: EvalPlan,
+    *,
+    label: str,
+    expert: bool = False,
+    needs_images: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> ScoreTable:
+    """Roll ``make_policy()`` out on every (setting, task) of ``plan``; save the table and videos.
+
+    A policy with ``make_tensordict_primer()`` (the multi-rate policy) gets its primer appended to
+    each env and its noise stream restarted from the rollout's seed, so runs repeat exactly.
+    ``expert=True`` builds the envs with ``expert_labels`` for ``retouch_rl.envs.expert_policy()``.
+    """
+    from torchrl.envs import TransformedEnv
+
+    from retouch_rl.collectors.rollout_video import write_rollout_video
+    from retouch_rl.envs import CONTROL_DT, make_env
+
+    if plan.rollouts < 1:
+        raise ValueError(f"rollouts: expected >= 1, got {plan.rollouts}")
+    table, out_dir = ScoreTable(label), Path(plan.out_dir)
+    render = needs_images or plan.videos > 0
+    for setting, tasks in plan.plan.items():
+        for task in tasks:
+            policy = make_policy()
+            env = make_env(task, setting, render=render, image_size=plan.image_size, seed=plan.seed,
+                           expert_labels=expert)
+            reset_rng = getattr(policy, "reset_rng", None)
+            if callable(getattr(policy, "make_tensordict_primer", None)):
+                env = TransformedEnv(env, policy.make_tensordict_primer())
+            dt = float(getattr(env, "control_dt", CONTROL_DT))
+            steps = plan.max_steps or max_rollout_steps(task, dt)
+            scores, kept = run_rollouts(env, policy, rollouts=plan.rollouts, seed=plan.seed, max_steps=steps,
+                                        keep=plan.videos if render else 0, before_rollout=reset_rng)
+            env.close()
+            table.add(setting, task, scores)
+            for i, td in enumerate(kept):
+                write_rollout_video(td, out_dir / "videos" / f"{label}_{setting}_{task}_{i}.mp4", dt)
+            if progress is not None:
+                progress(f"{task}/{setting}: mean score {sum(scores) / len(scores):.3f} over {len(scores)} rollouts")
+    table.save(out_dir)
+    return table

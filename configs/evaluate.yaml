@@ -1,0 +1,20 @@
+# retouch-rl evaluate: rubric scores per task and setting [SPEC 7], under an execution schedule [SPEC 5].
+# Example: retouch-rl evaluate checkpoint=runs/train/<run>/policy.safetensors tasks=all settings=standard,pull rollouts=20
+#          retouch-rl evaluate policy=expert tasks=ButtonPress rollouts=5
+policy: retouch       # retouch (a checkpoint under the multi-rate schedule) | expert (the scripted experts)
+checkpoint: null      # deployable export folder, training checkpoint, or train run folder
+tasks: all            # all, a comma list (ButtonPress,BottleGrasp) or a list
+settings: standard    # comma list; each task runs the settings it has (e.g. pull: BottleGrasp only)
+rollouts: 20          # per task and setting; rollout i is seeded seed + i
+schedule: blocking    # blocking | nonblocking | no_intra_chunk | fixed_latents
+offsets: [4, 8, 12]   # refinement offsets within the 16-step chunk
+latency:              # sim-time inference latency
+  preset: paper       # paper (52.25 / 19.54 ms) | zero | null to use the fields below
+  mode: fixed         # fixed | measured (the model's own wall time; not reproducible)
+  full_ms: 52.25
+  refine_ms: 19.54
+seed: 0
+image_size: 96        # rendered view size
+videos: 2             # mp4s per task and setting (the first rollouts); 0: none
+max_steps: null       # null: the task's timeout (60 s, 120 s for CabinetRetrieval/LiquidTransfer)
+out_dir: null         # null: Hydra's run folder

@@ -1,0 +1,69 @@
+"""Score a policy (or the scripted experts) by the rubric; write the paper's table and videos.
+
+``retouch-rl evaluate checkpoint=<path> tasks=all settings=standard,pull rollouts=20 schedule=blocking``
+rolls the checkpoint out under the multi-rate schedule on every task and setting, prints and saves
+``scores.md`` / ``scores.json`` (tasks as columns, mean score in %, macro average, per setting) and
+a few mp4s with the tactile heat-map and the score overlaid. ``policy=expert`` scores the scripted
+closed-loop experts through the same path. Latency is simulated (``latency.*``), so with fixed
+latency a run repeats exactly by seed.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from retouch_rl.collectors.evaluation import EvalPlan, evaluate, resolve_settings, resolve_tasks
+from retouch_rl.collectors.latency import LatencyConfig
+from retouch_rl.collectors.multirate_policy import MultiRatePolicy
+from retouch_rl.collectors.policy_loading import load_policy
+from retouch_rl.collectors.schedules import make_schedule
+
+POLICIES = ("retouch", "expert")
+
+
+def latency_config(node: DictConfig) -> LatencyConfig:
+    """``latency.preset`` (paper | zero) or ``latency.mode`` + ``full_ms`` / ``refine_ms``."""
+    if node.get("preset"):
+        return LatencyConfig.preset(str(node.preset))
+    return LatencyConfig(str(node.mode), float(node.full_ms), float(node.refine_ms))
+
+
+def policy_factory(cfg: DictConfig):
+    """A function building a fresh policy module per (task, setting), and the table label."""
+    if cfg.policy == "expert":
+        from retouch_rl.envs import expert_policy
+
+        return expert_policy, "expert"
+    if cfg.checkpoint is None:
+        raise ValueError("checkpoint: required with policy=retouch, e.g. checkpoint=runs/train/<run>/policy.safetensors")
+    make_schedule(str(cfg.schedule), cfg.offsets)  # a bad schedule fails before anything loads
+    model = load_policy(cfg.checkpoint)
+    latency = latency_config(cfg.latency)
+    offsets = tuple(cfg.offsets) if cfg.offsets is not None else None
+
+    def make():
+        return MultiRatePolicy(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed))
+
+    make()  # validates variant vs schedule now, with a clear error
+    return make, f"{model.cfg.variant}-{cfg.schedule}"
+
+
+def main(cfg: DictConfig) -> None:
+    from retouch_rl.envs import SETTINGS, TASKS
+
+    if cfg.policy not in POLICIES:
+        raise ValueError(f"policy: expected one of {', '.join(POLICIES)}, got {cfg.policy!r}")
+    tasks = resolve_tasks(OmegaConf.to_object(cfg.tasks) if OmegaConf.is_list(cfg.tasks) else str(cfg.tasks),
+                          [t for t in TASKS if t in SETTINGS])
+    settings = OmegaConf.to_object(cfg.settings) if OmegaConf.is_list(cfg.settings) else str(cfg.settings)
+    plan = EvalPlan(
+        plan=resolve_settings(settings, tasks, SETTINGS), rollouts=int(cfg.rollouts), seed=int(cfg.seed),
+        image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
+        out_dir=Path(cfg.out_dir) if cfg.out_dir else Path.cwd(),
+    )
+    make, label = policy_factory(cfg)
+    table = evaluate(make, plan, label=label, expert=cfg.policy == "expert",
+                     needs_images=cfg.policy != "expert", progress=print)
+    print(table.markdown())
+    print(f"saved: {plan.out_dir / 'scores.md'}, {plan.out_dir / 'scores.json'}")
