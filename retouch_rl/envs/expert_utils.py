@@ -101,8 +101,3 @@ def rotate_toward(current: np.ndarray, goal: np.ndarray, max_angle: float) -> np
     m = np.zeros(9)
     mujoco.mju_quat2Mat(m, q / np.linalg.norm(q))
     return m.reshape(3, 3)
-
-
-def blend(a: np.ndarray, b: np.ndarray, t: float) -> np.ndarray:
-    t = float(np.clip(t, 0.0, 1.0))
-    return (1 - t) * a + t * b
