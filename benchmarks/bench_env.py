@@ -5,7 +5,9 @@ Replays a recorded expert episode (so the hand makes and holds contact) and repo
   - the share of step time spent in physics, taxel forces, the rubric and rendering;
   - the TorchRL side: the native batched env against ``SerialEnv`` over the same number of envs.
 
-    python benchmarks/bench_env.py [--task BottleGrasp] [--steps 400] [--num-envs 4]
+    python benchmarks/bench_env.py [--task BottleGrasp] [--steps 400] [--num-envs 4] [--parallel]
+
+``--parallel`` adds ``ParallelEnv`` (one process per env; spawn start-up excluded).
 """
 from __future__ import annotations
 
@@ -89,6 +91,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--num-envs", type=int, default=4)
     p.add_argument("--image-size", type=int, default=96)
+    p.add_argument("--parallel", action="store_true", help="also time ParallelEnv (one process per env)")
     args = p.parse_args()
     torch.set_num_threads(1)
     actions = record_expert(args.task, args.steps)
@@ -120,9 +123,25 @@ def main() -> None:
     print(f"| make_env(num_envs=1) | {single:.0f} |")
     print(f"| make_env(num_envs={k}) native batch | {r_native:.0f} |")
     print(f"| SerialEnv({k}) of make_env | {r_serial:.0f} |")
+    if args.parallel:
+        from torchrl.envs import ParallelEnv
+
+        parallel = ParallelEnv(k, _ParallelFactory(args.task))
+        print(f"| ParallelEnv({k}) of make_env | {time_env(parallel, short):.0f} |")
+        parallel.close()
     print(f"\nnative / SerialEnv speed ratio (same run): {r_native / r_serial:.2f}")
     native.close()
     serial.close()
+
+
+class _ParallelFactory:
+    """A picklable env factory for ParallelEnv's spawned workers."""
+
+    def __init__(self, task: str):
+        self.task = task
+
+    def __call__(self):
+        return make_env(self.task, render=False)
 
 
 if __name__ == "__main__":
