@@ -199,8 +199,9 @@ class CabinetRetrieval(Task):
         g = d.site_xpos[sim.grasp_site].copy()
         rot = rotate_toward(d.xmat[sim.ik.hand_body].reshape(3, 3), hand_side(), 0.08)
         beaker = d.xpos[self.beaker].copy()
-        if self.tilt(sim) > 0.6:  # knocked over: stand clear
-            return reach(sim, sim.grasp_site, step_toward(g, g + [0, -0.05, 0.05], 0.01), OPEN, rot)
+        if self.tilt(sim) > 0.6:  # knocked over (it cannot be set upright): hover clear of it
+            clear = np.array([beaker[0], beaker[1] - 0.12, 0.3])
+            return reach(sim, sim.grasp_site, step_toward(g, clear, 0.01), OPEN, rot)
         if self.beaker_held(sim):
             return self._carry(sim, g, beaker, rot)
         out = beaker[1] < d.xpos[self.cabinet][1] - BEAKER_R - 0.02
@@ -238,9 +239,10 @@ class CabinetRetrieval(Task):
         if np.linalg.norm(g - grasp) < 0.006:
             return reach(sim, site, grasp, CLOSE, rot)
         fingers_open = np.abs(sim.proprio[6:] - OPEN).max() < 0.3
-        if aligned and fingers_open and _near_segment(g, pre, grasp, 0.01):
+        # Generous corridors: the arm sags up to ~1 cm under load, and a phase must not flicker.
+        if aligned and fingers_open and _near_segment(g, pre, grasp, 0.02):
             return reach(sim, site, step_toward(g, grasp, 0.004), OPEN, rot)
-        if aligned and fingers_open and _near_segment(g, above, pre, 0.015):
+        if aligned and fingers_open and _near_segment(g, above, pre, 0.025):
             return reach(sim, site, step_toward(g, pre, 0.008), OPEN, rot)
         if not fingers_open:  # let go first, where the hand is
             return reach(sim, site, g, OPEN, rot)
