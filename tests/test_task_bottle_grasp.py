@@ -65,6 +65,15 @@ def test_masses_and_positions_are_randomized_by_seed(sim):
     assert len(set(seen)) == 8 and len({s[0] for s in seen}) >= 2
 
 
+def test_same_seed_same_rollout():
+    a, b = TactileHandSim("BottleGrasp", setting="pull"), TactileHandSim("BottleGrasp", setting="pull")
+    for s in (a, b):
+        s.reset(11)
+        for _ in range(60):
+            s.step(s.expert_action())
+    assert np.array_equal(a.data.qpos, b.data.qpos) and np.array_equal(a.tactile_window, b.tactile_window)
+
+
 def test_the_expert_grasps_lifts_and_holds(sim):
     sim.reset(4)
     _run_expert(sim)
