@@ -134,3 +134,15 @@ def test_training_steps_reduce_the_loss_on_a_fixed_batch():
         opt.step()
     with torch.no_grad():
         assert total(0).item() < 0.5 * start
+
+
+def test_fixed_latents_variant_never_rewrites_the_latents():
+    torch.manual_seed(0)
+    policy = ReTouchPolicy(PolicyConfig.preset("tiny", variant="fixed_latents")).eval()
+    with torch.no_grad():
+        td = policy.full_pass(example_inputs(policy.cfg, batch=2, seed=5))
+        z0 = td[Keys.LATENTS].clone()
+        td[Keys.TACTILE_WINDOW] = td[Keys.TACTILE_WINDOW] * 2
+        for offset in (4, 8, 12):
+            td = policy.refine(td, offset)
+    assert torch.equal(td[Keys.LATENTS], z0)
