@@ -34,6 +34,7 @@ from retouch_rl.envs.task import Task, register_task
 BULB_R, BULB_HALF = 0.03, 0.035
 TUBE_R, TUBE_HALF = 0.006, 0.05
 TIP_BELOW = BULB_HALF + 2 * TUBE_HALF  # tip below the bulb centre
+BULB_SOLREF = 0.01  # s, contact time constant of the rubber bulb
 CAPACITY = 1.0  # ml
 RATE = 2.5  # ml/s through a squeezed bulb
 SQUEEZE_RANGE = (40.0, 55.0)  # N on the pads, bulb threshold
@@ -74,7 +75,9 @@ class LiquidTransfer(Task):
         bulb = drop.add_geom(name="dropper_bulb", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[BULB_R, BULB_HALF, 0],
                              rgba=[0.75, 0.2, 0.15, 1], mass=0.04)
         set_contact(bulb, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
-        tube = drop.add_geom(name="dropper_tube", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[TUBE_R, TUBE_HALF, 0],
+        bulb.solref = [BULB_SOLREF, 1.0]  # rubber: a softer contact than the rigid objects' (and stable on a light body)
+        # A capsule (rounded glass tip): smooth, analytic contacts with the vessel and holder walls.
+        tube = drop.add_geom(name="dropper_tube", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[TUBE_R, TUBE_HALF - TUBE_R, 0],
                              pos=[0, 0, -BULB_HALF - TUBE_HALF], rgba=[0.8, 0.9, 0.95, 0.4], mass=0.005)
         set_contact(tube, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
         drop.add_site(name="dropper_tip", pos=[0, 0, -TIP_BELOW], size=[0.002, 0, 0], group=5)
@@ -260,8 +263,10 @@ class LiquidTransfer(Task):
         g = d.site_xpos[sim.grasp_site].copy()
         hand_now = d.xmat[sim.ik.hand_body].reshape(3, 3)
         rot = rotate_toward(hand_now, hand_side(), 0.08)
-        if self.tilt(sim) > 0.6:  # knocked over: stand clear (it cannot be re-grasped upright)
-            return reach(sim, sim.grasp_site, step_toward(g, g + [0, 0, 0.05], 0.01), OPEN, rot)
+        if self.tilt(sim) > 0.6:  # knocked over (it cannot be re-grasped upright): hover clear of it
+            drop = d.xpos[self.body]
+            clear = np.array([drop[0], drop[1] - 0.12, 0.3])
+            return reach(sim, sim.grasp_site, step_toward(g, clear, 0.01), OPEN, rot)
         if not self.held(sim):
             return self._grasp(sim, g, hand_now, rot)
         tip = self.tip_pos(sim)
