@@ -11,6 +11,7 @@ defaults:
 
 seed: 0
 device: auto
+num_threads: null   # torch intra-op threads (null: torch's default); 1 is fastest on a busy CPU
 precision: auto
 steps: 2000         # paper: 20k updates
 batch_size: 32      # windows per rank (paper: 32 global); each gives frames.history + frames.future frames

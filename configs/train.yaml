@@ -11,6 +11,7 @@ defaults:
 
 seed: 0
 device: auto          # auto | cpu | cuda
+num_threads: null     # torch intra-op threads (null: torch's default); 1 is fastest on a busy CPU
 precision: auto       # auto: bf16 autocast where the device has it, float32 on CPU | bf16 | fp32
 steps: 2000           # optimizer steps (paper: 80k)
 batch_size: 8         # per rank (paper: 8 global)

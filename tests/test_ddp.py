@@ -121,7 +121,7 @@ def test_torchrun_two_cpu_ranks_train_recipe(tmp_path):
     cli = Path(sys.executable).parent / "retouch-rl"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "--no-python",
            str(cli), "train", "model=tiny", "optim=tiny", "logger=csv", f"data.dir={tmp_path / 'demos'}",
-           f"out_dir={tmp_path / 'run'}", "device=cpu", "steps=3", "batch_size=2", "log_every=1", "ckpt_every=3",
+           f"out_dir={tmp_path / 'run'}", "device=cpu", "num_threads=1", "steps=3", "batch_size=2", "log_every=1", "ckpt_every=3",
            "check_ranks_every=1", "eval_batches=1", "progress=false"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)

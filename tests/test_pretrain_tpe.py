@@ -27,7 +27,7 @@ def data_dir(tmp_path_factory):
 def config(name, data_dir, out_dir, *overrides):
     with initialize_config_module("retouch_rl.configs", version_base="1.3"):
         return compose(name, overrides=[
-            "model=tiny", "optim=tiny", "logger=csv", f"data.dir={data_dir}", f"out_dir={out_dir}", "device=cpu",
+            "model=tiny", "optim=tiny", "logger=csv", f"data.dir={data_dir}", f"out_dir={out_dir}", "device=cpu", "num_threads=1",
             "log_every=1", "eval_batches=2", "progress=false", *overrides])
 
 

@@ -17,7 +17,7 @@ from retouch_rl.objectives.tpe_pretraining import TPEPretrainConfig
 from retouch_rl.training.optim import build_optimizer
 
 CLI = Path(sys.executable).parent / "retouch-rl"
-TINY = ["model=tiny", "optim=tiny", "device=cpu", "steps=2", "batch_size=2", "log_every=1", "ckpt_every=2",
+TINY = ["model=tiny", "optim=tiny", "device=cpu", "num_threads=1", "steps=2", "batch_size=2", "log_every=1", "ckpt_every=2",
         "eval_batches=1", "progress=false"]
 
 

@@ -26,7 +26,7 @@ def config(data_dir, out_dir, *overrides):
     with initialize_config_module("retouch_rl.configs", version_base="1.3"):
         return compose("train", overrides=[
             "model=tiny", "optim=tiny", "logger=csv", f"data.dir={data_dir}", f"out_dir={out_dir}",
-            "device=cpu", "batch_size=4", "steps=8", "log_every=1", "ckpt_every=4", "eval_every=0",
+            "device=cpu", "num_threads=1", "batch_size=4", "steps=8", "log_every=1", "ckpt_every=4", "eval_every=0",
             "eval_batches=1", "freeze_tpe_steps=0", "progress=false", *overrides])
 
 

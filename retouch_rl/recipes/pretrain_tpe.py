@@ -25,7 +25,7 @@ from retouch_rl.training.data import open_dataset, task_selection
 from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_patch_reconstruction
-from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything
+from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads
 from retouch_rl.training.tpe_frames import TPEFrameLoader
 from retouch_rl.training.trainer import LoopConfig, Trainer
 
@@ -51,6 +51,7 @@ def heldout_frames(dataset, cfg: DictConfig) -> torch.Tensor:
 
 def main(cfg: DictConfig) -> None:
     TPEPretrainConfig(**OmegaConf.to_container(cfg.pretrain_tpe_loss, resolve=True))  # bad loss config fails first
+    set_threads(cfg.get("num_threads"))
     ctx = D.init_distributed(cfg.device)
     run_dir = resolve_run_dir(cfg, "pretrain_tpe")
     resume_from = check_run_dir(run_dir, bool(cfg.resume))

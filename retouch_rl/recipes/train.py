@@ -23,7 +23,7 @@ from retouch_rl.training.ema import EMA
 from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves
-from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything
+from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads
 from retouch_rl.training.trainer import LoopConfig, Trainer
 
 
@@ -63,6 +63,7 @@ def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.dev
 
 def main(cfg: DictConfig) -> None:
     PolicyConfig.from_dict(cfg.model, cfg.variant)  # an unknown variant or field fails first
+    set_threads(cfg.get("num_threads"))
     ctx = D.init_distributed(cfg.device)
     run_dir = resolve_run_dir(cfg, "train")
     resume_from = check_run_dir(run_dir, bool(cfg.resume))

@@ -51,6 +51,14 @@ def save_config(cfg: DictConfig, run_dir: Path) -> Path:
     return path
 
 
+def set_threads(num_threads: int | None) -> None:
+    """``num_threads`` from the config (None keeps torch's default)."""
+    if num_threads:
+        if num_threads < 1:
+            raise ValueError(f"num_threads: expected >= 1 or null, got {num_threads}")
+        torch.set_num_threads(int(num_threads))
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
