@@ -34,6 +34,7 @@ PULL_AFTER_S, PULL_RATE, PULL_MAX, SLIP = 1.0, 30.0, 150.0, 0.015
 CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5,
                      middle_pip=1.5, ring_mcp=1.5, ring_pip=1.5, little_mcp=1.5, little_pip=1.5)
 APPROACH_Y = -0.07  # m: the pre-grasp stands off the bottle on the -y side (the palm faces +y)
+HOVER = np.array([0.45, -0.2, 0.3])  # where the grasp centre waits if the bottle was knocked over
 
 
 @register_task
@@ -75,6 +76,7 @@ class BottleGrasp(Task):
         self.pull_state = "off" if self.setting == "pull" else "none"  # off -> on -> done
         self.pull_ref: np.ndarray | None = None  # bottle position in the hand frame when the pull began
         d.xfrc_applied[self.body] = 0.0
+        self.phase = "fly"  # the expert's last phase (fly/rise/descend/beside/approach/close/lift/fallen)
 
     # ---- state ---------------------------------------------------------------------------------
     def base_height(self, sim) -> float:
@@ -136,22 +138,35 @@ class BottleGrasp(Task):
         pre = grasp + np.array([0.0, APPROACH_Y, 0.0])
         safe = np.array([pre[0], pre[1], bottle[2] + HALF_HEIGHT + 0.12])
         if self.tilt(sim) > 0.6:
-            return reach(sim, site, step_toward(g, safe, 0.01), OPEN, rot)  # knocked over: stand clear
+            self.phase = "fallen"
+            return reach(sim, site, step_toward(g, HOVER, 0.01), OPEN, rot)  # knocked over: stand clear
         rel = self.in_hand(sim)
         near = np.linalg.norm(g - grasp) < 0.015 or (abs(rel[0] - 0.042) < 0.02 and abs(rel[1]) < 0.05)
         if self.hand_contacts(sim) >= 3 and near:
             # Gripped: lift until the bottle's base is at LIFT_TARGET, however far it slipped.
+            self.phase = "lift"
             goal = g + np.array([0.0, 0.0, LIFT_TARGET - self.base_height(sim)])
             return reach(sim, site, step_toward(g, goal, 0.004), CLOSE, rot)
         if np.linalg.norm(g - grasp) < 0.006 or (self.hand_contacts(sim) >= 1 and np.linalg.norm(g - grasp) < 0.015):
+            self.phase = "close"
             return reach(sim, site, step_toward(g, grasp, 0.003), CLOSE, rot)  # at the bottle: close
-        fingers_open = np.abs(sim.proprio[6:] - OPEN).max() < 0.3
-        if aligned and fingers_open and _near_segment(g, pre, grasp, 0.012):
-            return reach(sim, site, step_toward(g, grasp, 0.004), OPEN, rot)  # palm onto the bottle
-        if aligned and fingers_open and _near_segment(g, safe, pre, 0.015):
-            return reach(sim, site, step_toward(g, pre, 0.01), OPEN, rot)
+        ready = np.abs(hand_now - hand_side()).max() < 0.2 and np.abs(sim.proprio[6:] - OPEN).max() < 0.5
+        side = g[1] - bottle[1]  # < 0: on the palm's side of the bottle, where the approach is free
+        off_line = max(abs(g[0] - grasp[0]), abs(g[2] - grasp[2]))
+        if ready and side < -0.005 and off_line < 0.03:
+            # In the approach corridor: line up in x and z, then slide the palm onto the bottle.
+            self.phase = "approach"
+            goal = grasp if off_line < 0.012 else np.array([grasp[0], g[1], grasp[2]])
+            return reach(sim, site, step_toward(g, goal, 0.004), OPEN, rot)
+        if ready and side < -0.03 and np.linalg.norm((g - pre)[[0, 2]]) < 0.1:
+            self.phase = "beside"
+            return reach(sim, site, step_toward(g, pre, 0.01), OPEN, rot)  # beside it: to the pre-grasp
+        if ready and _near_segment(g, safe, pre, 0.02):
+            self.phase = "descend"
+            return reach(sim, site, step_toward(g, pre, 0.01), OPEN, rot)  # descend to the pre-grasp
         # Anywhere else: rise clear of the bottle first, then fly to above the pre-grasp point.
         low = g[2] < safe[2] - 0.02 and np.linalg.norm((g - bottle)[:2]) < 0.15
+        self.phase = "rise" if low else "fly"
         goal = np.array([g[0], g[1], safe[2]]) if low else safe
         return reach(sim, site, step_toward(g, goal, 0.012), OPEN, rot)
 
