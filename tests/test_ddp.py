@@ -63,10 +63,19 @@ def run(rank: int, world: int, port: int, out: str, loop_steps: int = STEPS, res
     shutdown(ctx)
 
 
+_USED_PORTS: set[int] = set()
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A free loopback port never handed out before in this session (a just-closed store's port
+    may still be in TIME_WAIT)."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _USED_PORTS:
+            _USED_PORTS.add(port)
+            return port
 
 
 def test_two_cpu_ranks_end_with_identical_weights(tmp_path):
