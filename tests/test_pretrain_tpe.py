@@ -56,6 +56,20 @@ def test_ranks_draw_disjoint_shards_of_the_global_batch(data_dir):
     assert np.array_equal(np.concatenate([s.batch(5) for s in shards]), sampler_whole.batch(5))
 
 
+def test_nan_in_stored_tactile_names_the_episode(tmp_path):
+    from retouch_rl.data import format as fmt
+
+    ds = write_synthetic_dataset(tmp_path, num_episodes=4, min_length=5, max_length=5, image_size=16)
+    ep = ds.episodes[ds.split.train[0]]
+    stored = np.memmap(fmt.field_file(ep.path, "tactile"), dtype=np.float32, mode="r+")
+    stored[:] = np.nan  # every frame of that episode
+    stored.flush()
+    loader = TPEFrameLoader(DemoDataset(tmp_path), batch_size=16, seed=0)
+    with pytest.raises(ValueError, match=f"NaN/inf in stored tactile of episode {ep.index}"):
+        for k in range(20):
+            loader.get_batch(k)
+
+
 def test_tiny_pretraining_improves_and_its_encoder_starts_stage_two(data_dir, tmp_path):
     run = tmp_path / "stage1"
     pretrain_tpe.main(config("pretrain_tpe", data_dir, run, "steps=60", "batch_size=16", "ckpt_every=30",

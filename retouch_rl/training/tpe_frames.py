@@ -59,9 +59,8 @@ class TPEFrameLoader:
         for i, (e, picks) in enumerate(zip(episodes, self.frame_indices(k, np.asarray(episodes), np.asarray(starts)))):
             np.take(self.dataset.arrays(int(e))["tactile"], picks, axis=0, out=frames[i])
         x = torch.from_numpy(frames)
-        bad = ~torch.isfinite(x.flatten(1)).all(1)
-        if bad.any():
-            e = int(episodes[int(bad.nonzero()[0])])
+        if not np.isfinite(frames.sum(dtype=np.float64)):  # exact for float32 input; locate only on failure
+            e = int(episodes[int((~torch.isfinite(x.flatten(1)).all(1)).nonzero()[0])])
             raise ValueError(f"{self.dataset.episodes[e].path}: NaN/inf in stored tactile of episode {e}")
         return TensorDict({Keys.TACTILE: x, Keys.EPISODE: torch.as_tensor(episodes)}, batch_size=[len(episodes)])
 
