@@ -39,6 +39,7 @@ CAPACITY = 1.0  # ml
 RATE = 2.5  # ml/s through a squeezed bulb
 SQUEEZE_RANGE = (40.0, 55.0)  # N on the pads, bulb threshold
 MASS_RANGE = (0.03, 0.08)  # kg
+HOLLOW_INERTIA = 2.0  # inertia / that of a solid of the same shape and mass
 # Holder: a post with a square well that keeps the dropper upright, bulb resting on its top.
 HOLDER_HALF, HOLDER_TOP, WELL_HALF = 0.015, 0.105, 0.009
 # Vessels: octagonal glass walls on a base disc.
@@ -112,7 +113,8 @@ class LiquidTransfer(Task):
         self.bulb = sim.geom_id("dropper_bulb")
         self.qadr = int(m.jnt_qposadr[sim.joint_id("dropper")])
         self.tip = sim.site_id("dropper_tip")
-        self.inertia_per_kg = m.body_inertia[self.body] / m.body_mass[self.body]
+        # A hollow bulb and tube: thin-walled, about twice the inertia of the solid the geoms imply.
+        self.inertia_per_kg = HOLLOW_INERTIA * m.body_inertia[self.body] / m.body_mass[self.body]
         self.holder = sim.body_id("holder")
         self.source = sim.body_id("source")
         self.beaker = sim.body_id("beaker")
