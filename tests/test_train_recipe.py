@@ -85,6 +85,16 @@ def test_resume_with_another_preset_is_rejected(data_dir, tmp_path):
         train.main(config(data_dir, tmp_path, "steps=4", "resume=true", "model.expert_dim=48"))
 
 
+def test_resume_on_a_resplit_dataset_is_rejected(tmp_path):
+    from retouch_rl.data.dataset import finalize_dataset
+
+    write_synthetic_dataset(tmp_path / "d", num_episodes=10, min_length=20, max_length=30, image_size=32)
+    train.main(config(tmp_path / "d", tmp_path / "run", "steps=2", "ckpt_every=2"))
+    finalize_dataset(tmp_path / "d", seed=5)  # a different train/test split of the same episodes
+    with pytest.raises(CheckpointMismatchError, match="data split"):
+        train.main(config(tmp_path / "d", tmp_path / "run", "steps=4", "resume=true"))
+
+
 def test_missing_dataset_fails_before_compute(tmp_path):
     with pytest.raises(FileNotFoundError, match="data.dir"):
         train.main(config(tmp_path / "nowhere", tmp_path / "run"))
@@ -140,3 +150,10 @@ def test_stage1_weights_initialise_both_tpes_and_stay_frozen(data_dir, tmp_path)
     for expert in ("fae", "hae"):
         for k, v in learned.items():
             assert torch.equal(ckpt["model"][f"{expert}.tactile.{k}"], v), (expert, k)
+
+
+def test_stage1_encoder_of_another_preset_is_rejected(data_dir, tmp_path):
+    TactilePatchEncoder(TPEConfig.preset("small")).save(tmp_path / "small_encoder.safetensors")
+    with pytest.raises(ValueError, match="do not fit"):
+        train.main(config(data_dir, tmp_path / "run", f"tpe_init={tmp_path / 'small_encoder.safetensors'}"))
+    assert not (tmp_path / "run" / "checkpoints").exists()
