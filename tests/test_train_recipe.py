@@ -71,6 +71,8 @@ def test_resume_matches_uninterrupted_run(data_dir, tmp_path, monkeypatch):
     assert full == part
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
+    csv = (tmp_path / "part" / "csv" / "train-tiny-full" / "scalars" / "loss.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in csv] == list(range(1, 9))  # one row per step after the resume
 
 
 def test_fresh_run_refuses_an_existing_run_dir(data_dir, tmp_path):

@@ -77,6 +77,19 @@ class RunLogger:
             for k, v in metrics.items():
                 backend.log_scalar(k, float(v), step=step)
 
+    def rewind(self, step: int) -> None:
+        """On resume: drop CSV rows logged after ``step`` by the killed run, so each file holds one
+        row per step (the resumed run logs those steps again)."""
+        for backend in self.backends:
+            log_dir = getattr(getattr(backend, "experiment", None), "log_dir", None)
+            if log_dir is None or not hasattr(backend.experiment, "files"):
+                continue
+            for path in Path(log_dir, "scalars").rglob("*.csv"):
+                rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
+                tmp = path.with_suffix(".csv.tmp")
+                tmp.write_text("".join(r + "\n" for r in rows))
+                os.replace(tmp, path)
+
     def close(self) -> None:
         for backend in self.backends:
             exp = getattr(backend, "experiment", None)

@@ -159,6 +159,8 @@ class Trainer:
             self.ema.load_state_dict(ckpt["ema"])
         self.step, self.batches = int(ckpt["step"]), int(ckpt["batches"])
         self.logger.history.load_state_dict(ckpt["history"], upto_step=self.step)
+        if self.ctx.is_main:
+            self.logger.rewind(self.step)
         self._iter = self.make_batches(self.batches)  # the iterator position
         restore_rng(ckpt["rng"][self.ctx.rank], self.generators)  # after opening the iterator, which may draw
 
