@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from retouch_rl.envs.render import MultiViewRenderer
 from retouch_rl.envs.sim import TactileHandSim
 from retouch_rl.envs.tasks.liquid_transfer import CAPACITY, LEVEL_RANGE, MASS_RANGE, SQUEEZE_RANGE
 
@@ -100,6 +101,34 @@ def test_lighting_changes_during_the_episode_and_standard_lights_stay():
     for _ in range(50):
         std.step(std.expert_action())
     assert np.array_equal(std.model.light_diffuse[std.task.lamps], before)
+
+
+def test_the_expert_refills_a_dropper_that_lost_its_liquid(sim):
+    """Closed loop: liquid vanishes mid-carry (as after a stray squeeze); the expert goes back."""
+    sim.reset(5)
+    task = sim.task
+    _run_expert(sim, until=lambda s: s.task.volume >= CAPACITY and s.task.tip_pos(s)[2] > 0.1)
+    task.volume = 0.2 * CAPACITY
+    _run_expert(sim, until=lambda s: s.task.submerged(s))
+    assert task.dispensed == 0.0  # it went back to the source, not on to the beaker
+    _run_expert(sim)
+    assert sim.termination == "success" and sim.status.credit == pytest.approx(1.0)
+
+
+def test_dynamic_lights_change_the_images_of_a_still_scene():
+    def frames(setting):
+        s = TactileHandSim("LiquidTransfer", setting=setting)
+        s.reset(1)
+        r = MultiViewRenderer(s.model, 48, views=("front",))
+        try:
+            first = r.render(s.data)["front"].astype(float)
+            for _ in range(60):  # 1.2 s holding still
+                s.step(s.proprio)
+            return np.abs(r.render(s.data)["front"].astype(float) - first).mean()
+        finally:
+            r.close()
+
+    assert frames("lighting") > 5.0 * max(frames("standard"), 0.2)
 
 
 def test_lighting_is_only_a_liquid_transfer_setting():
