@@ -43,6 +43,7 @@ FRICTIONLOSS, DAMPING = (1.0, 4.0), (2.0, 8.0)
 MASS_RANGE = (0.1, 0.3)
 # Expert.
 GRASP_Z = 0.102  # m above the beaker base, where the grasp centre meets it
+GRASP_DEPTH = 0.042  # m: the grasp centre lies this far in front of the hand's axis (palmar)
 CARRY_BASE_Z = 0.07  # m: the carried beaker's base clears the drawer walls this high
 DESCENT_OFFSET = 0.012  # m: the palm comes down this far off the beaker, then closes in
 CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5, middle_pip=1.5,
@@ -85,10 +86,12 @@ class CabinetRetrieval(Task):
         for s in (-1, 1):
             _box(drawer, cfg, f"drawer_side_{'lr'[s > 0]}", (0.003, LENGTH / 2, DRAWER_WALL_H / 2),
                  (s * DRAWER_HALF_X, LENGTH / 2, wall_z), inner, mass=0.02)
-        _box(drawer, cfg, "drawer_back", (DRAWER_HALF_X, 0.003, DRAWER_WALL_H / 2), (0, LENGTH, wall_z), inner, mass=0.02)
+        _box(drawer, cfg, "drawer_back", (DRAWER_HALF_X, 0.003, DRAWER_WALL_H / 2), (0, LENGTH, wall_z), inner,
+             mass=0.02)
         handle_y = -PANEL - STANDOFF
-        h = drawer.add_geom(name="drawer_handle", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[HANDLE_R, HANDLE_HALF, 0],
-                            pos=[0, handle_y, HANDLE_Z], rgba=[0.75, 0.75, 0.78, 1], mass=0.05)
+        h = drawer.add_geom(name="drawer_handle", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                            size=[HANDLE_R, HANDLE_HALF, 0], pos=[0, handle_y, HANDLE_Z],
+                            rgba=[0.75, 0.75, 0.78, 1], mass=0.05)
         set_contact(h, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
         for s in (-1, 1):
             _box(drawer, cfg, f"drawer_post_{'bt'[s > 0]}", (0.006, STANDOFF / 2, 0.006),
@@ -185,14 +188,16 @@ class CabinetRetrieval(Task):
         return r.T @ (pos - d.xpos[sim.ik.hand_body])
 
     def beaker_held(self, sim) -> bool:
+        """Gripped: several hand bodies touch it and it sits in front of the palm."""
         rel = self._in_hand(sim, sim.data.xpos[self.beaker])
-        return self.beaker_contacts(sim) >= 3 and abs(rel[0] - 0.042) < 0.02 and abs(rel[1]) < 0.06
+        return self.beaker_contacts(sim) >= 3 and abs(rel[0] - GRASP_DEPTH) < 0.02 and abs(rel[1]) < 0.06
 
     def handle_held(self, sim) -> bool:
         """The hand is closed around the handle (touching it, the bar between palm and fingers)."""
         rel = self._in_hand(sim, sim.data.site_xpos[self.handle_site])
         closed = sim.proprio[10:].mean() > 0.7
-        return closed and self._touching(sim, self.handle_geom)[0] >= 2 and abs(rel[0] - 0.042 + HANDLE_GRASP_Y) < 0.025 and abs(rel[1]) < 0.04
+        in_palm = abs(rel[0] - GRASP_DEPTH + HANDLE_GRASP_Y) < 0.025 and abs(rel[1]) < 0.04
+        return closed and in_palm and self._touching(sim, self.handle_geom)[0] >= 2
 
     def expert(self, sim):
         d = sim.data
@@ -268,7 +273,8 @@ class CabinetRetrieval(Task):
 
 def _box(body, cfg, name, half, pos, rgba, mass=None):
     kw = {} if mass is None else {"mass": mass}
-    g = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos), rgba=list(rgba), **kw)
+    g = body.add_geom(name=name, type=mujoco.mjtGeom.mjGEOM_BOX, size=list(half), pos=list(pos),
+                      rgba=list(rgba), **kw)
     set_contact(g, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=3)
     return g
 

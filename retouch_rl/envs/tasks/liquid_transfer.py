@@ -5,13 +5,17 @@ has aspirated (held volume >= half its capacity); +0.4 once >= half a capacity h
 into the beaker (the episode then ends). Timeout 120 s.
 
 Liquid is state, not fluid [SPEC 10]: the dropper holds ``volume`` (ml). The bulb is squeezed when
-the hand's normal force on it passes the bulb's threshold (randomized stiffness, felt on the
-pads). Each control step, a squeezed bulb aspirates at ``RATE`` while the tip is below the
-source's liquid surface, dispenses into the beaker while the tip is inside or just above the
-beaker's opening, and spills anywhere else.
+the fingertip pads' total normal force on it passes the bulb's threshold (its randomized
+stiffness: exactly what the taxels feel). Each control step, a squeezed bulb aspirates at
+``RATE`` while the tip is below the source's liquid surface, dispenses into the beaker while the
+tip is inside or just above the beaker's opening, and spills anywhere else.
+
+Physics: the bulb is rubber, with a softer contact (``BULB_SOLREF``) than the rigid objects; the
+dropper is hollow (``HOLLOW_INERTIA``). Both keep a hard squeeze on this light body stable.
 
 Randomized per episode (seeded): holder, source and beaker positions, liquid level, dropper mass,
-bulb friction and squeeze threshold (40-55 N on the pads; the images do not show it). The beaker is transparent.
+bulb friction and squeeze threshold (40-55 N on the pads; the images do not show it). The beaker
+is transparent.
 Setting ``lighting``: the two scene lights and the headlight change colour, brightness and
 direction during the episode (random phases and frequencies per episode).
 
@@ -54,6 +58,7 @@ ABOVE_TARGET = 0.05  # m: a tip up to this far above the beaker's rim still disp
 LIFTED = 0.02  # m above its rest pose: the dropper has been taken
 
 GRASP_UP = 0.002  # m: the grasp centre sits this far above the bulb centre
+GRASP_DEPTH = 0.042  # m: the grasp centre lies this far in front of the hand's axis (palmar)
 CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5, middle_pip=1.5,
                      ring_mcp=1.5, ring_pip=1.5, little_mcp=1.5, little_pip=1.5)
 LIGHT_GRIP = 0.08  # rad: a holding grip commands the fingers this far past where they are
@@ -76,10 +81,11 @@ class LiquidTransfer(Task):
         bulb = drop.add_geom(name="dropper_bulb", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[BULB_R, BULB_HALF, 0],
                              rgba=[0.75, 0.2, 0.15, 1], mass=0.04)
         set_contact(bulb, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
-        bulb.solref = [BULB_SOLREF, 1.0]  # rubber: a softer contact than the rigid objects' (and stable on a light body)
+        bulb.solref = [BULB_SOLREF, 1.0]  # rubber: softer than the rigid objects (and stable on a light body)
         # A capsule (rounded glass tip): smooth, analytic contacts with the vessel and holder walls.
-        tube = drop.add_geom(name="dropper_tube", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[TUBE_R, TUBE_HALF - TUBE_R, 0],
-                             pos=[0, 0, -BULB_HALF - TUBE_HALF], rgba=[0.8, 0.9, 0.95, 0.4], mass=0.005)
+        tube = drop.add_geom(name="dropper_tube", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                             size=[TUBE_R, TUBE_HALF - TUBE_R, 0], pos=[0, 0, -BULB_HALF - TUBE_HALF],
+                             rgba=[0.8, 0.9, 0.95, 0.4], mass=0.005)
         set_contact(tube, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
         drop.add_site(name="dropper_tip", pos=[0, 0, -TIP_BELOW], size=[0.002, 0, 0], group=5)
         self._add_holder(world, cfg)
@@ -253,7 +259,7 @@ class LiquidTransfer(Task):
     # ---- expert --------------------------------------------------------------------------------
     def held(self, sim) -> bool:
         rel = self._in_hand(sim)
-        return self.hand_contacts(sim) >= 3 and abs(rel[0] - 0.042) < 0.02 and abs(rel[1]) < 0.05
+        return self.hand_contacts(sim) >= 3 and abs(rel[0] - GRASP_DEPTH) < 0.02 and abs(rel[1]) < 0.05
 
     def _in_hand(self, sim) -> np.ndarray:
         d = sim.data
