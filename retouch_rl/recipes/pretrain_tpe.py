@@ -11,6 +11,7 @@ held-out split every ``eval_every`` steps and at the end. Outputs in the run fol
 from __future__ import annotations
 
 import json
+import math
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -93,7 +94,8 @@ def finish(trainer: Trainer, loss: TPEPretrainLoss, heldout: torch.Tensor, datas
     """Encoder export (heads dropped), final diagnostics, loss curves and the Fig. 5 panel."""
     loss.export_encoder(run_dir / "encoder.safetensors")
     diag = {k[5:]: v for k, v in trainer.logger.history.points.items() if k.startswith("diag/")}
-    final = {k: v[-1][1] for k, v in diag.items()}
+    # NaN (e.g. no active patch in the held-out frames) becomes null: diagnostics.json stays strict JSON
+    final = {k: (None if math.isnan(v[-1][1]) else v[-1][1]) for k, v in diag.items()}
     (run_dir / "diagnostics.json").write_text(json.dumps({"step": trainer.step, "heads": loss.cfg.heads, **final}, indent=2))
     plot_loss_curves(trainer.logger.history, run_dir / "loss_curves.png")
     loss.eval()
