@@ -26,14 +26,22 @@ from retouch_rl.envs.task import Task, register_task
 
 COB_RADIUS, COB_HALF = 0.012, 0.04  # m: a small cob, 8 cm tall
 PEDESTAL_HALF = (0.03, 0.03, 0.06)
+COLLAR = (0.0135, 0.003, 0.006)  # inner half-width, wall half-thickness, half-height (m)
 HEIGHT_RANGE = (0.02, 0.10)  # m, pedestal top above the table
 TRAIN_X, TRAIN_Y = (0.48, 0.58), (-0.08, 0.08)  # the training region
 TEST_X, TEST_Y = (0.42, 0.64), (-0.15, 0.15)  # `position`: here, but outside TRAIN (+ MARGIN)
 MARGIN = 0.01
 MASS_RANGE = (0.04, 0.12)  # kg
+NOMINAL_MASS = 0.08
+# A solid cylinder this thin has an axial inertia 8x below its transverse one; spinning (e.g.
+# knocked off its pedestal) at the 2 ms step its explicit gyroscopic term then diverges in free
+# flight (seen at ~40 rad/s). The axial inertia is raised to 2/3 of the transverse one, which
+# keeps it stable beyond 200 rad/s and changes nothing a grasp depends on (mass, shape, friction).
+AXIAL_INERTIA_RATIO = 2 / 3
 LIFT = 0.05  # m, the rubric's lift of the cob's base above the pedestal
 LIFT_TARGET = 0.10  # m, the expert lifts this high
 MAX_TILT = 0.35  # rad
+ROLL_FRICTION = 0.002  # m
 HOLD_S, SLIP = 3.0, 0.01
 PINCH_DEPTH = 0.022  # m, the pinch point sits this far below the cob's top
 # Between the thumb and index pads of the open pinch hand, in the hand frame relative to the palm
@@ -41,9 +49,11 @@ PINCH_DEPTH = 0.022  # m, the pinch point sits this far below the cob's top
 PINCH_LOCAL = np.array([0.018, 0.03, 0.09])
 CURLED = dict(ring_mcp=1.6, ring_pip=1.8, little_mcp=1.6, little_pip=1.8)
 OPEN_PINCH = hand_posture(thumb_rot=1.6, thumb_mcp=-0.2, index_mcp=-0.2, middle_mcp=-0.2, **CURLED)
-CLOSE_PINCH = hand_posture(thumb_rot=1.6, thumb_mcp=0.7, thumb_ip=0.3, index_mcp=0.9, index_pip=0.3,
-                           middle_mcp=0.9, middle_pip=0.3, **CURLED)
-SQUEEZE = 0.12  # rad: the pinch closes this far past the fingers' current angles (a gentle grip)
+# Closing: the fingers' distal joints curl more than the thumb's, so the index and middle pads
+# meet the cob as high as the (shorter) thumb's pad and the pinch holds it upright (tilt < 0.1 rad).
+CLOSE_PINCH = hand_posture(thumb_rot=1.6, thumb_mcp=0.7, thumb_ip=-0.2, index_mcp=0.9, index_pip=1.0,
+                           middle_mcp=0.9, middle_pip=1.0, **CURLED)
+SQUEEZE = 0.25  # rad: the pinch closes this far past the fingers' current angles (a bounded grip)
 
 
 @register_task
@@ -58,12 +68,30 @@ class CobGrasp(Task):
         g = ped.add_geom(name="pedestal", type=mujoco.mjtGeom.mjGEOM_BOX, size=list(PEDESTAL_HALF),
                          rgba=[0.35, 0.45, 0.35, 1])
         set_contact(g, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=3)
+        # A low collar round the cob's foot (a cob holder): a cob dropped back onto the pedestal
+        # stays on it, nearly upright, instead of toppling off.
+        w, t, hc = COLLAR
+        top = PEDESTAL_HALF[2] + hc
+        for k, (x, y, hx, hy) in enumerate([(w + t, 0, t, w + 2 * t), (-w - t, 0, t, w + 2 * t),
+                                            (0, w + t, w, t), (0, -w - t, w, t)]):
+            wall = ped.add_geom(name=f"collar_{k}", type=mujoco.mjtGeom.mjGEOM_BOX, size=[hx, hy, hc],
+                                pos=[x, y, top], rgba=[0.3, 0.4, 0.3, 1])
+            set_contact(wall, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=3)
+        # The implicit integrator keeps the Coriolis terms' derivatives, which implicitfast drops:
+        # a thin cob spinning after a knock diverged under implicitfast in 25 of 60 drop tests
+        # (0 of 60 here), at about 25 % more physics time.
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICIT
         cob = spec.worldbody.add_body(name="cob", pos=[0.53, 0.0, 0.06 + COB_HALF])
         cob.add_freejoint(name="cob")
+        cob.explicitinertial = True
+        cob.mass, cob.inertia = NOMINAL_MASS, list(_inertia(NOMINAL_MASS))
+        cob.ipos, cob.iquat = [0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]  # centre of mass at the body origin
         c = cob.add_geom(name="cob", type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[COB_RADIUS, COB_HALF, 0],
-                         rgba=[0.95, 0.8, 0.25, 1], mass=0.08)
-        set_contact(c, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
+                         rgba=[0.95, 0.8, 0.25, 1])
+        set_contact(c, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=6)
         c.solref = [0.008, 1.0]  # a thin, light body: a softer contact keeps the pinch stable
+        # Rolling friction (condim 6): a dropped cob stops rolling, and soft pads resist it turning.
+        c.friction = [cfg.friction[0], cfg.friction[1], ROLL_FRICTION]
         for k in range(4):  # kernel rows: looks only
             a = k * np.pi / 2
             cob.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.003, COB_HALF * 0.85, 0],
@@ -89,6 +117,7 @@ class CobGrasp(Task):
         d.qpos[self.qadr: self.qadr + 7] = [*self.xy, self.height + COB_HALF, 1, 0, 0, 0]
         self.mass = rng.uniform(*MASS_RANGE)
         m.body_mass[self.body] = self.mass
+        m.body_inertia[self.body] = _inertia(self.mass)
         m.geom_friction[self.geom, 0] = rng.uniform(0.8, 1.2)
         self.held_since: float | None = None
         self.hold_ref: np.ndarray | None = None  # cob position in the hand frame when the hold began
@@ -142,36 +171,52 @@ class CobGrasp(Task):
         d = sim.data
         rot = hand_down()
         cob = d.xpos[self.body].copy()
-        top = cob[2] + COB_HALF
+        axis = d.xmat[self.body].reshape(3, 3)[:, 2]
+        top = cob + COB_HALF * axis
+        grasp = cob + (COB_HALF - PINCH_DEPTH) * axis  # on the cob's axis, however it leans
         palm = d.site_xpos[sim.palm_site]
         pinch = palm + d.xmat[sim.ik.hand_body].reshape(3, 3) @ PINCH_LOCAL
 
         def go(target, hand):
             return reach(sim, sim.palm_site, target - rot @ PINCH_LOCAL, hand, rot)
 
-        grasp = np.array([cob[0], cob[1], top - PINCH_DEPTH])
-        if self.tilt(sim) > 0.6:  # knocked over: stand clear
-            return go(step_toward(pinch, np.array([pinch[0], pinch[1], top + 0.12]), 0.01), OPEN_PINCH)
-        lateral = np.linalg.norm((pinch - cob)[:2])
+        tilt = self.tilt(sim)
+        if tilt > 0.6:  # knocked over (off its holder): stand clear
+            return go(step_toward(pinch, np.array([pinch[0], pinch[1], top[2] + 0.12]), 0.01), OPEN_PINCH)
+        lateral = np.linalg.norm((pinch - grasp)[:2])
         if self.pinched(sim) and lateral < 0.02:
+            if tilt > MAX_TILT:
+                # Held askew: set it back down in its holder and let go, to pinch it again upright.
+                if self.base_lift(sim) > 0.004:
+                    return go(step_toward(pinch, pinch - [0, 0, self.base_lift(sim)], 0.004), self.squeeze(sim))
+                return go(pinch, OPEN_PINCH)
             # Pinched: lift until the cob's base is LIFT_TARGET above the pedestal, however far it slipped.
             goal = pinch + np.array([0.0, 0.0, LIFT_TARGET - self.base_lift(sim)])
             return go(step_toward(pinch, goal, 0.004), self.squeeze(sim))
+        if tilt > MAX_TILT - 0.05:  # still settling after a release: wait just above it, open
+            return go(step_toward(pinch, grasp + [0, 0, 0.03], 0.006), OPEN_PINCH)
         if np.linalg.norm(pinch - grasp) < 0.006:
             return go(grasp, self.squeeze(sim))  # at the cob: close the pinch
         hand_open = np.abs(sim.proprio[6:] - OPEN_PINCH).max() < 0.3
-        cruise = top + 0.05
+        cruise = top[2] + 0.05
         if hand_open and lateral < 0.006 and pinch[2] < cruise + 0.01:
             return go(step_toward(pinch, grasp, 0.006), OPEN_PINCH)  # straight down onto the cob
-        if pinch[2] < top + 0.03 and lateral > 0.015:
+        if pinch[2] < top[2] + 0.03 and lateral > 0.015:
             return go(step_toward(pinch, np.array([pinch[0], pinch[1], cruise]), 0.012), OPEN_PINCH)
-        return go(step_toward(pinch, np.array([cob[0], cob[1], cruise]), 0.012), OPEN_PINCH)
+        return go(step_toward(pinch, np.array([grasp[0], grasp[1], cruise]), 0.012), OPEN_PINCH)
 
     @staticmethod
     def squeeze(sim) -> np.ndarray:
         """Close the pinch at most ``SQUEEZE`` rad past the fingers' current angles: once they
         touch the cob the servos then press with a bounded torque (kp * SQUEEZE)."""
         return np.minimum(CLOSE_PINCH, np.maximum(sim.proprio[6:] + SQUEEZE, OPEN_PINCH))
+
+
+def _inertia(mass: float) -> np.ndarray:
+    """Diagonal inertia (kg m^2) of the cob: a solid cylinder's transverse moment, and the axial
+    moment raised to ``AXIAL_INERTIA_RATIO`` of it (see above)."""
+    transverse = mass * (3 * COB_RADIUS**2 + (2 * COB_HALF) ** 2) / 12
+    return np.array([transverse, transverse, AXIAL_INERTIA_RATIO * transverse])
 
 
 def _position(rng: np.random.Generator, setting: str) -> np.ndarray:

@@ -61,6 +61,10 @@ class SpongeWipe(Task):
         set_contact(s, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
         s.friction = [0.3, 0.005, 0.0001]  # pair friction is the max: fingers grip it at theirs (1.0)
         s.solref = [0.01, 1.0]  # a little give, as foam has
+        # The implicit integrator keeps the Coriolis terms' derivatives, which implicitfast drops:
+        # a spinning free sponge (flicked off the board) diverged under implicitfast in 26 of 60
+        # drop tests (0 of 60 here), at about 25 % more physics time.
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICIT
 
     def bind(self, sim):
         m = sim.model
