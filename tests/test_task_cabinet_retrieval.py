@@ -3,6 +3,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from retouch_rl.envs.expert_utils import hand_side
 from retouch_rl.envs.render import MultiViewRenderer
 from retouch_rl.envs.sim import TactileHandSim
 from retouch_rl.envs.tasks.cabinet_retrieval import BEAKER_HALF, FRICTIONLOSS, MASS_RANGE, OPENED, TRAVEL
@@ -138,6 +139,24 @@ def test_the_expert_reopens_a_drawer_pushed_shut(sim):
     assert not np.array_equal(q_beaker, sim.data.qpos[adr: adr + 7])
     _run_expert(sim)
     assert sim.termination == "success" and sim.status.credit == 1.0
+
+
+def test_the_expert_leaves_a_start_above_the_cabinet_without_hitting_it(sim):
+    """Closed loop from a state it never plans for: the hand just above the cabinet's top."""
+    sim.reset(4)
+    top = sim.data.xpos[sim.task.cabinet] + [0.0, 0.09, 0.0]
+    q = sim.ik.solve(sim.proprio, sim.grasp_site, np.array([top[0], top[1], 0.24]), hand_side())
+    sim.set_robot_qpos(q)
+    m, d, cabinet = sim.model, sim.data, sim.task.cabinet
+    robot = m.body_rootid[m.geom_bodyid] == m.body("arm_base").id  # (ngeom,) robot geoms
+    hits = 0
+    while sim.termination is None:
+        sim.step(sim.expert_action())
+        g1, g2 = d.contact.geom1[: d.ncon], d.contact.geom2[: d.ncon]
+        on_cabinet = (m.geom_bodyid[g1] == cabinet) | (m.geom_bodyid[g2] == cabinet)
+        hits += int((on_cabinet & (robot[g1] | robot[g2])).sum())
+    assert sim.termination == "success" and sim.status.credit == 1.0
+    assert hits == 0  # it rose clear of the carcass before moving on
 
 
 def test_the_expert_succeeds_under_execution_noise():

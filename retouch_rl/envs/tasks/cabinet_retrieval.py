@@ -44,6 +44,7 @@ MASS_RANGE = (0.1, 0.3)
 # Expert.
 GRASP_Z = 0.102  # m above the beaker base, where the grasp centre meets it
 GRASP_DEPTH = 0.042  # m: the grasp centre lies this far in front of the hand's axis (palmar)
+CLEAR_Z = INNER_H + 0.1  # m: the grasp centre this high keeps the whole hand above the cabinet
 CARRY_BASE_Z = 0.07  # m: the carried beaker's base clears the drawer walls this high
 DESCENT_OFFSET = 0.012  # m: the palm comes down this far off the beaker, then closes in
 CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5, middle_pip=1.5,
@@ -243,6 +244,10 @@ class CabinetRetrieval(Task):
             above = np.array([pre[0], pre[1], grasp[2] + half + 0.12])
         if np.linalg.norm(g - grasp) < 0.006:
             return reach(sim, site, grasp, CLOSE, rot)
+        if self._over_cabinet(sim, g):  # e.g. a DAgger state: rise clear of the carcass, then leave it
+            up = g[2] < CLEAR_Z - 0.01
+            goal = np.array([g[0], g[1], CLEAR_Z]) if up else np.array([above[0], above[1], CLEAR_Z])
+            return reach(sim, site, step_toward(g, goal, 0.012), OPEN, rot)
         fingers_open = np.abs(sim.proprio[6:] - OPEN).max() < 0.3
         # Generous corridors: the arm sags up to ~1 cm under load, and a phase must not flicker.
         if aligned and fingers_open and _near_segment(g, pre, grasp, 0.02):
@@ -254,6 +259,12 @@ class CabinetRetrieval(Task):
         low = g[2] < above[2] - 0.02 and np.linalg.norm((g - above)[:2]) > 0.02
         goal = np.array([g[0], g[1], above[2]]) if low else above
         return reach(sim, site, step_toward(g, goal, 0.012), OPEN, rot)
+
+    def _over_cabinet(self, sim, g) -> bool:
+        """The hand is above the carcass, at a height where moving could hit its top."""
+        c = sim.data.xpos[self.cabinet]
+        x_overlap = g[0] - 0.12 < c[0] + INNER_HALF_X + WALL and g[0] + 0.1 > c[0] - INNER_HALF_X - WALL
+        return bool(x_overlap and g[1] > c[1] - 0.03 and g[2] > INNER_H - 0.05)
 
     def _carry(self, sim, g, beaker, rot):
         """Lift the held beaker over the drawer wall, carry it over the mat, lower it, let go."""
