@@ -114,6 +114,47 @@ def test_the_expert_grasps_again_after_the_cob_is_put_back(sim):
     assert sim.termination == "success" and sim.time - t0 > 3.5
 
 
+def test_a_cob_let_go_over_its_holder_lands_in_it_upright(sim):
+    sim.reset(8)
+    t = sim.task
+    sim.data.qpos[t.qadr: t.qadr + 7] = [*(t.xy + [0.001, -0.001]), t.height + COB_HALF + 0.015, 1, 0, 0, 0]
+    mujoco.mj_forward(sim.model, sim.data)
+    for _ in range(50):
+        sim.step(sim.proprio)
+    assert sim.termination is None and sim.task.base_lift(sim) == pytest.approx(0.0, abs=2e-3)
+    assert sim.task.tilt(sim) < MAX_TILT
+
+
+def test_a_spinning_cob_flung_across_the_table_stays_numerically_stable(sim):
+    """A knocked cob spins fast; the integrator must not blow it up (see ``cob_grasp.py``)."""
+    dof = sim.model.jnt_dofadr[sim.joint_id("cob")]
+    for trial in range(6):
+        sim.reset(trial)
+        rng = np.random.default_rng(trial)
+        t = sim.task
+        quat = rng.normal(size=4)
+        sim.data.qpos[t.qadr: t.qadr + 7] = [*(t.xy + [0.0, 0.06]), t.height + 0.15, *(quat / np.linalg.norm(quat))]
+        sim.data.qvel[dof: dof + 6] = [*rng.normal(0, 0.3, 3), *rng.normal(0, 25, 3)]
+        mujoco.mj_forward(sim.model, sim.data)
+        for _ in range(60):
+            sim.step(sim.proprio)
+            assert sim.termination is None
+        assert np.abs(sim.data.qvel[dof: dof + 6]).max() < 100.0
+
+
+def test_the_expert_finishes_after_a_noisy_learners_turns(sim):
+    """DAgger: the learner acts on some steps (here the expert's action plus noise), the expert on
+    the others; the expert completes from whatever states the learner leaves."""
+    sim.reset(9)
+    rng = np.random.default_rng(0)
+    while sim.termination is None:
+        a = sim.expert_action().astype(np.float64)
+        if (sim.steps // 40) % 2 == 1 and sim.steps < 600:
+            a += np.concatenate([rng.normal(0, 0.005, 6), rng.normal(0, 0.1, 12)])
+        sim.step(a)
+    assert sim.termination == "success" and sim.status.credit == 1.0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("setting,threshold", [("standard", 0.95), ("position", 0.9)])
 def test_expert_mean_score_over_20_seeds(setting, threshold):

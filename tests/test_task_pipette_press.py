@@ -100,6 +100,19 @@ def test_the_expert_recovers_when_the_hand_is_pulled_off(sim):
     assert sim.termination == "success" and sim.status.credit == 1.0
 
 
+def test_the_expert_finishes_after_a_noisy_learners_turns(sim):
+    """DAgger: the learner acts on some steps (here the expert's action plus noise), the expert on
+    the others; the expert completes from whatever states the learner leaves."""
+    sim.reset(8)
+    rng = np.random.default_rng(0)
+    while sim.termination is None:
+        a = sim.expert_action().astype(np.float64)
+        if (sim.steps // 20) % 2 == 1 and sim.steps < 600:
+            a += np.concatenate([rng.normal(0, 0.005, 6), rng.normal(0, 0.1, 12)])
+        sim.step(a)
+    assert sim.termination == "success" and sim.status.credit == 1.0
+
+
 @pytest.mark.slow
 def test_expert_scores_at_least_095_over_20_seeds():
     s = TactileHandSim("PipettePress")

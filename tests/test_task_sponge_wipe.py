@@ -104,6 +104,37 @@ def test_the_expert_recovers_when_the_sponge_is_moved_away(sim):
     assert sim.status.credit == 1.0
 
 
+def test_a_flicked_sponge_stays_numerically_stable(sim):
+    """A sponge flicked off the board spins; the integrator must not blow it up (see ``sponge_wipe.py``)."""
+    dof = sim.model.jnt_dofadr[sim.joint_id("sponge")]
+    for trial in range(6):
+        sim.reset(trial)
+        rng = np.random.default_rng(trial)
+        t = sim.task
+        quat = rng.normal(size=4)
+        board = sim.model.body_pos[t.board][:2]
+        sim.data.qpos[t.qadr: t.qadr + 7] = [*board, t.height + 0.15, *(quat / np.linalg.norm(quat))]
+        sim.data.qvel[dof: dof + 6] = [*rng.normal(0, 0.3, 3), *rng.normal(0, 25, 3)]
+        mujoco.mj_forward(sim.model, sim.data)
+        for _ in range(60):
+            sim.step(sim.proprio)
+            assert sim.termination is None
+        assert np.abs(sim.data.qvel[dof: dof + 6]).max() < 100.0
+
+
+def test_the_expert_finishes_after_a_noisy_learners_turns(sim):
+    """DAgger: the learner acts on some steps (here the expert's action plus noise), the expert on
+    the others; the expert completes from whatever states the learner leaves."""
+    sim.reset(7)
+    rng = np.random.default_rng(0)
+    while sim.termination is None:
+        a = sim.expert_action().astype(np.float64)
+        if (sim.steps // 40) % 2 == 1 and sim.steps < 600:
+            a += np.concatenate([rng.normal(0, 0.005, 6), rng.normal(0, 0.1, 12)])
+        sim.step(a)
+    assert sim.termination == "success" and sim.status.credit == 1.0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("setting,threshold", [("standard", 0.95), ("height", 0.9)])
 def test_expert_mean_score_over_20_seeds(setting, threshold):
