@@ -51,7 +51,7 @@ def run_train(preset: str, data_dir: Path, out: Path, steps: int, batch_size: in
 def run_pretrain(preset: str, data_dir: Path, out: Path, steps: int, batch_size: int) -> dict:
     from retouch_rl.recipes import pretrain_tpe
 
-    cfg = OmegaConf.create({**base_cfg(data_dir, out, steps, batch_size), "model": PolicyConfig.preset(preset).to_dict(),
+    cfg = OmegaConf.create({**base_cfg(data_dir, out, steps, batch_size), "model": PolicyConfig.preset(preset).to_dict(), "check_ranks_every": 0,
                             "pretrain_tpe_loss": OmegaConf.to_container(OmegaConf.load(ROOT / "configs/pretrain_tpe_loss/three_head.yaml")),
                             "frames": {"history": 2, "future": 2}})
     pretrain_tpe.main(cfg)

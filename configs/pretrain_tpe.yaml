@@ -23,6 +23,7 @@ log_every: 10
 ckpt_every: 500
 eval_every: 500     # the six held-out diagnostics; also at the end
 eval_batches: 8
+check_ranks_every: 0  # DDP: every N steps assert all ranks hold identical weights (0: off)
 progress: true
 resume: false
 out_dir: null

@@ -70,7 +70,8 @@ def main(cfg: DictConfig) -> None:
     logger = RunLogger(cfg.logger, run_dir, f"pretrain_tpe-{loss.cfg.heads}", enabled=ctx.is_main, config=resolved)
     trainer = Trainer(
         LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
-                   grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress),
+                   grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
+                   check_ranks_every=cfg.check_ranks_every),
         model=loss, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=loader.batches, ctx=ctx,
         run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
         identity={"model_config": plain({"encoder": loss.encoder.cfg.__dict__, "loss": loss.cfg.__dict__}),
