@@ -59,16 +59,31 @@ def main(cfg: DictConfig) -> None:
     dataset = open_dataset(cfg.data)
     seed_everything(cfg.seed)
     loss = make_loss(cfg, dataset).to(ctx.device)
-    optimizer, scheduler = build_optimizer({"tpe": list(loss.parameters())}, cfg.optim, cfg.steps)
-    loader = TPEFrameLoader(dataset, "train", batch_size=cfg.batch_size, seed=cfg.seed,
-                            history_frames=cfg.frames.history, future_frames=cfg.frames.future,
-                            task_weights=task_selection(dataset, cfg.tasks), rank=ctx.rank, world_size=ctx.world_size)
     heldout = heldout_frames(dataset, cfg).to(ctx.device)
     if ctx.is_main:
         save_config(cfg, run_dir)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     logger = RunLogger(cfg.logger, run_dir, f"pretrain_tpe-{loss.cfg.heads}", enabled=ctx.is_main, config=resolved)
-    trainer = Trainer(
+    try:
+        trainer = make_trainer(cfg, ctx, dataset, loss, heldout, run_dir, logger, resolved)
+        if resume_from is not None:
+            trainer.resume(resume_from)
+        trainer.run()
+        if ctx.is_main:
+            finish(trainer, loss, heldout, dataset, run_dir)
+    finally:
+        logger.close()
+        D.shutdown(ctx)
+
+
+def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, loss: TPEPretrainLoss, heldout: torch.Tensor,
+                 run_dir, logger: RunLogger, resolved: dict) -> Trainer:
+    """AdamW over encoder + heads, the frame loader (disjoint shards), held-out diagnostics."""
+    optimizer, scheduler = build_optimizer({"tpe": list(loss.parameters())}, cfg.optim, cfg.steps)
+    loader = TPEFrameLoader(dataset, "train", batch_size=cfg.batch_size, seed=cfg.seed,
+                            history_frames=cfg.frames.history, future_frames=cfg.frames.future,
+                            task_weights=task_selection(dataset, cfg.tasks), rank=ctx.rank, world_size=ctx.world_size)
+    return Trainer(
         LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
                    grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
                    check_ranks_every=cfg.check_ranks_every),
@@ -79,15 +94,6 @@ def main(cfg: DictConfig) -> None:
         evaluate=lambda step: {f"diag/{k}": v for k, v in loss.diagnostics(heldout).items()},
         extra_state=lambda: {"config": plain(resolved)},
     )
-    if resume_from is not None:
-        trainer.resume(resume_from)
-    try:
-        trainer.run()
-        if ctx.is_main:
-            finish(trainer, loss, heldout, dataset, run_dir)
-    finally:
-        logger.close()
-        D.shutdown(ctx)
 
 
 @torch.no_grad()

@@ -70,19 +70,33 @@ def main(cfg: DictConfig) -> None:
     dataset = open_dataset(cfg.data)
     seed_everything(cfg.seed)
     policy = make_policy(cfg, dataset).to(ctx.device)
-    loss = ReTouchLoss(policy, seed=cfg.seed + 1_000_003 * ctx.rank).to(ctx.device)
-    groups = param_groups(policy)
-    has_tpe = bool(groups["tpe"])
-    optimizer, scheduler = build_optimizer(groups, cfg.optim, cfg.steps,
-                                           frozen_steps={"tpe": cfg.freeze_tpe_steps} if has_tpe else None)
-    loader = train_loader(cfg.data, dataset, batch_size=cfg.batch_size, seed=cfg.seed, tasks=cfg.tasks,
-                          rank=ctx.rank, world_size=ctx.world_size)
     if ctx.is_main:
         save_config(cfg, run_dir)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     logger = RunLogger(cfg.logger, run_dir, f"train-{policy.cfg.name}-{policy.cfg.variant}", enabled=ctx.is_main,
                        config=resolved)
-    trainer = Trainer(
+    try:
+        trainer = make_trainer(cfg, ctx, dataset, policy, run_dir, logger, resolved)
+        if resume_from is not None:
+            trainer.resume(resume_from)
+        trainer.run()
+        if ctx.is_main:
+            finish(trainer, policy, run_dir)
+    finally:
+        logger.close()
+        D.shutdown(ctx)
+
+
+def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPolicy, run_dir, logger: RunLogger,
+                 resolved: dict) -> Trainer:
+    """Loss (noise seeded per rank), AdamW with the ``tpe``/``policy`` groups, loader, EMA, eval."""
+    loss = ReTouchLoss(policy, seed=cfg.seed + 1_000_003 * ctx.rank).to(ctx.device)
+    groups = param_groups(policy)
+    optimizer, scheduler = build_optimizer(groups, cfg.optim, cfg.steps,
+                                           frozen_steps={"tpe": cfg.freeze_tpe_steps} if groups["tpe"] else None)
+    loader = train_loader(cfg.data, dataset, batch_size=cfg.batch_size, seed=cfg.seed, tasks=cfg.tasks,
+                          rank=ctx.rank, world_size=ctx.world_size)
+    return Trainer(
         LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
                    grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
                    find_unused_parameters=cfg.find_unused_parameters, check_ranks_every=cfg.check_ranks_every),
@@ -95,15 +109,6 @@ def main(cfg: DictConfig) -> None:
         evaluate=make_evaluate(loss, heldout_batches(dataset, cfg.batch_size, cfg.eval_batches), cfg.seed, ctx.device),
         extra_state=lambda: {"config": plain(resolved)},
     )
-    if resume_from is not None:
-        trainer.resume(resume_from)
-    try:
-        trainer.run()
-        if ctx.is_main:
-            finish(trainer, policy, run_dir)
-    finally:
-        logger.close()
-        D.shutdown(ctx)
 
 
 def finish(trainer: Trainer, policy: ReTouchPolicy, run_dir) -> None:
