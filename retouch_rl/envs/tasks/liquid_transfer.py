@@ -75,6 +75,9 @@ class LiquidTransfer(Task):
 
     # ---- model ---------------------------------------------------------------------------------
     def build(self, spec, cfg):
+        # The implicit integrator keeps the Coriolis terms' derivatives, which implicitfast drops:
+        # a light dropper spinning after a knock can diverge under implicitfast.
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICIT
         world = spec.worldbody
         drop = world.add_body(name="dropper", pos=[0.53, -0.15, HOLDER_TOP + BULB_HALF])
         drop.add_freejoint(name="dropper")
