@@ -11,7 +11,7 @@ Output batch: ``Keys.TACTILE`` ``(B, 4, 5, 120, 3)``: history, history, future, 
 """
 from __future__ import annotations
 
-from typing import Iterator, Mapping, Sequence
+from typing import Iterator, Mapping
 
 import numpy as np
 import torch
