@@ -42,7 +42,8 @@ def test_a_pipette_in_its_rack_scores_zero(sim):
 
 def test_a_grasp_alone_scores_04(sim):
     _grasp_without_pressing(sim, 1)
-    assert sim.status.credit == pytest.approx(0.4) and sim.status.rubric == {"grasped": True, "third": False, "half": False}
+    assert sim.status.credit == pytest.approx(0.4)
+    assert sim.status.rubric == {"grasped": True, "third": False, "half": False}
     assert sim.task.travel(sim) < 0.1
 
 

@@ -8,12 +8,18 @@ cob moving less than ``SLIP`` in the hand (the episode then ends).
 
 Randomized per episode (seeded): the pedestal's position and height (2-10 cm), the cob's mass
 (40-120 g) and friction. Setting ``position``: the pedestal stands outside the training region
-(a ring around it), to test positions never seen in training.
+(a ring around it), to test positions never seen in training. The cob stands in a low collar (a
+holder) on the pedestal, so a cob set back down stays upright on it.
+
+Physics: the cob has condim 6 (rolling friction), and the task switches the model to MuJoCo's
+``implicit`` integrator: a thin spinning body diverges under ``implicitfast`` (see below).
 
 Expert: a precision pinch from above. Fingers down, thumb opposed, the index and middle fingers
 and the thumb open; the pinch point (between the thumb and index pads) comes down over the cob's
 upper part, the thumb and the two fingers close on it, and the hand lifts it 10 cm. Each step it
-re-reads the cob's pose: a cob that slipped out is grasped again, a fallen one is left alone.
+re-reads the cob's pose: a cob that slipped out is grasped again, one held askew is set back in
+its holder and pinched again, one knocked off its pedestal is left alone (this hand cannot pick a
+cob up lying on the table).
 """
 from __future__ import annotations
 
@@ -44,8 +50,8 @@ MAX_TILT = 0.35  # rad
 ROLL_FRICTION = 0.002  # m
 HOLD_S, SLIP = 3.0, 0.01
 PINCH_DEPTH = 0.022  # m, the pinch point sits this far below the cob's top
-# Between the thumb and index pads of the open pinch hand, in the hand frame relative to the palm
-# site (found from the hand's kinematics: see the module tests).
+# Midway between the thumb and index pads of the open pinch hand (pads at x = 0.057 and -0.023,
+# measured from the hand's kinematics), in the hand frame relative to the palm site.
 PINCH_LOCAL = np.array([0.018, 0.03, 0.09])
 CURLED = dict(ring_mcp=1.6, ring_pip=1.8, little_mcp=1.6, little_pip=1.8)
 OPEN_PINCH = hand_posture(thumb_rot=1.6, thumb_mcp=-0.2, index_mcp=-0.2, middle_mcp=-0.2, **CURLED)
@@ -225,6 +231,7 @@ def _position(rng: np.random.Generator, setting: str) -> np.ndarray:
         return np.array([rng.uniform(*TRAIN_X), rng.uniform(*TRAIN_Y)])
     while True:
         p = np.array([rng.uniform(*TEST_X), rng.uniform(*TEST_Y)])
-        inside = TRAIN_X[0] - MARGIN <= p[0] <= TRAIN_X[1] + MARGIN and TRAIN_Y[0] - MARGIN <= p[1] <= TRAIN_Y[1] + MARGIN
-        if not inside:
+        in_x = TRAIN_X[0] - MARGIN <= p[0] <= TRAIN_X[1] + MARGIN
+        in_y = TRAIN_Y[0] - MARGIN <= p[1] <= TRAIN_Y[1] + MARGIN
+        if not (in_x and in_y):
             return p

@@ -177,7 +177,7 @@ class PipettePress(Task):
                 # Press: flex the thumb past where it is, until the button reaches the goal travel.
                 thumb = float(sim.proprio[6 + THUMB_MCP])
                 hand[THUMB_MCP] = min(THUMB_MAX, thumb + THUMB_LEAD) if self.travel(sim) < PRESS_GOAL else thumb
-            return go(grasp, hand)
+            return go(step_toward(grip, grasp, 0.006), hand)  # held where it stands in its rack
         if np.linalg.norm(grip - grasp) < 0.006:
             return go(grasp, CLOSE)  # at the barrel: close the fist
         fingers_open = np.abs(sim.proprio[6:] - OPEN).max() < 0.3
