@@ -45,6 +45,7 @@ MASS_RANGE = (0.1, 0.3)
 GRASP_Z = 0.102  # m above the beaker base, where the grasp centre meets it
 GRASP_DEPTH = 0.042  # m: the grasp centre lies this far in front of the hand's axis (palmar)
 CLEAR_Z = INNER_H + 0.1  # m: the grasp centre this high keeps the whole hand above the cabinet
+HOVER_LOW, HOVER_HIGH = (0.35, -0.3), (0.75, 0.3)  # xy box where the hand waits by a fallen beaker
 CARRY_BASE_Z = 0.07  # m: the carried beaker's base clears the drawer walls this high
 DESCENT_OFFSET = 0.012  # m: the palm comes down this far off the beaker, then closes in
 CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5, middle_pip=1.5,
@@ -62,6 +63,9 @@ class CabinetRetrieval(Task):
 
     # ---- model ---------------------------------------------------------------------------------
     def build(self, spec, cfg):
+        # The implicit integrator keeps the Coriolis terms' derivatives, which implicitfast drops:
+        # a knocked-over beaker rolling and spinning can diverge under implicitfast.
+        spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICIT
         world = spec.worldbody
         cab = world.add_body(name="cabinet", pos=[0.55, 0.08, 0.0])
         wood = [0.55, 0.42, 0.3, 1]
@@ -206,7 +210,7 @@ class CabinetRetrieval(Task):
         rot = rotate_toward(d.xmat[sim.ik.hand_body].reshape(3, 3), hand_side(), 0.08)
         beaker = d.xpos[self.beaker].copy()
         if self.tilt(sim) > 0.6:  # knocked over (it cannot be set upright): hover clear of it
-            clear = np.array([beaker[0], beaker[1] - 0.12, 0.3])
+            clear = np.array([*np.clip(beaker[:2] - [0.0, 0.12], HOVER_LOW, HOVER_HIGH), 0.3])  # it may roll away
             return reach(sim, sim.grasp_site, step_toward(g, clear, 0.01), OPEN, rot)
         if self.beaker_held(sim):
             return self._carry(sim, g, beaker, rot)

@@ -63,6 +63,7 @@ CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5, middle_pip=1.
                      ring_mcp=1.5, ring_pip=1.5, little_mcp=1.5, little_pip=1.5)
 LIGHT_GRIP = 0.08  # rad: a holding grip commands the fingers this far past where they are
 APPROACH_Y = -0.07  # m: the pre-grasp stands off the bulb on the -y side (the palm faces +y)
+HOVER_LOW, HOVER_HIGH = (0.35, -0.3), (0.75, 0.3)  # xy box where the hand waits by a fallen dropper
 CRUISE = 0.06  # m: the tip travels this high above the taller vessel's rim
 
 
@@ -276,7 +277,7 @@ class LiquidTransfer(Task):
         rot = rotate_toward(hand_now, hand_side(), 0.08)
         if self.tilt(sim) > 0.6:  # knocked over (it cannot be re-grasped upright): hover clear of it
             drop = d.xpos[self.body]
-            clear = np.array([drop[0], drop[1] - 0.12, 0.3])
+            clear = np.array([*np.clip(drop[:2] - [0.0, 0.12], HOVER_LOW, HOVER_HIGH), 0.3])  # it may roll away
             return reach(sim, sim.grasp_site, step_toward(g, clear, 0.01), OPEN, rot)
         if not self.held(sim):
             return self._grasp(sim, g, hand_now, rot)
