@@ -133,7 +133,7 @@ def _run_dir_overrides(recipe: str, overrides: list[str]) -> list[str]:
 
 
 def _one_line_value_errors(recipe_main, name: str):
-    """Bad input raises ``ValueError`` by project convention: report it in one line, exit status 2.
+    """Bad input raises ``ValueError`` (or ``FileNotFoundError``): report it in one line, exit status 2.
 
     ``SystemExit`` passes through Hydra's job runner untouched. ``HYDRA_FULL_ERROR=1`` keeps the
     traceback instead.
@@ -143,7 +143,7 @@ def _one_line_value_errors(recipe_main, name: str):
     def run(cfg):
         try:
             return recipe_main(cfg)
-        except ValueError as err:
+        except (ValueError, FileNotFoundError) as err:
             if os.environ.get("HYDRA_FULL_ERROR") == "1":
                 raise
             print(f"retouch-rl {name}: {' '.join(str(err).split())}", file=sys.stderr)

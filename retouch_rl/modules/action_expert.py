@@ -39,10 +39,18 @@ def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_peri
     return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1)
 
 
+def tpe_config(cfg: PolicyConfig) -> TPEConfig:
+    """The experts' encoder: the preset's descriptor MLP, tokens as wide as the expert.
+
+    Stage 1 builds its encoder from this too, so its weights load into both experts.
+    """
+    return TPEConfig.preset(cfg.tpe_preset, dim=cfg.expert_dim, theta_c=cfg.theta_c)
+
+
 def make_tactile_encoder(cfg: PolicyConfig, layout: TactileLayout | None) -> nn.Module | None:
     """The tactile encoder of one expert, by variant."""
     kind = cfg.switches.tactile
-    tpe_cfg = TPEConfig.preset(cfg.tpe_preset, dim=cfg.expert_dim, theta_c=cfg.theta_c)
+    tpe_cfg = tpe_config(cfg)
     if kind == "tpe":
         return TactilePatchEncoder(tpe_cfg, layout)
     if kind == "flat":

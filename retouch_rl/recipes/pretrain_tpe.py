@@ -17,7 +17,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from retouch_rl.modules.configuration import PolicyConfig
-from retouch_rl.modules.tactile_encoder import TPEConfig
+from retouch_rl.modules.action_expert import tpe_config
 from retouch_rl.objectives.tpe_pretraining import TPEPretrainConfig, TPEPretrainLoss
 from retouch_rl.schema import Keys
 from retouch_rl.training import distributed as D
@@ -33,9 +33,9 @@ from retouch_rl.training.trainer import LoopConfig, Trainer
 
 def make_loss(cfg: DictConfig, dataset) -> TPEPretrainLoss:
     """Encoder widths from the policy preset (so stage 2 can load it) + the loss config group."""
-    tpe_preset = PolicyConfig.from_dict(cfg.model).tpe_preset
+    tpe_cfg = tpe_config(PolicyConfig.from_dict(cfg.model))
     loss_cfg = TPEPretrainConfig(**OmegaConf.to_container(cfg.pretrain_tpe_loss, resolve=True))
-    loss = TPEPretrainLoss.build(TPEConfig.preset(tpe_preset), loss_cfg, layout=dataset.layout)
+    loss = TPEPretrainLoss.build(tpe_cfg, loss_cfg, layout=dataset.layout)
     stats = dataset.stats
     loss.encoder.set_normalization(stats.taxel_mean, stats.taxel_std.clamp_min(1e-6))
     return loss
