@@ -3,8 +3,10 @@ import mujoco
 import numpy as np
 import pytest
 
+from retouch_rl.envs import expert_policy, make_env
 from retouch_rl.envs.sim import TactileHandSim
 from retouch_rl.envs.tasks.sponge_wipe import HEIGHTS, N_MARKS, SPONGE_HALF, WIPE_FORCE
+from retouch_rl.schema import Keys
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +135,13 @@ def test_the_expert_finishes_after_a_noisy_learners_turns(sim):
             a += np.concatenate([rng.normal(0, 0.005, 6), rng.normal(0, 0.1, 12)])
         sim.step(a)
     assert sim.termination == "success" and sim.status.credit == 1.0
+
+
+def test_the_batched_torchrl_env_runs_the_expert_to_full_score():
+    env = make_env("SpongeWipe", setting="height", num_envs=2, render=False, seed=0, expert_labels=True)
+    td = env.rollout(600, expert_policy(), break_when_any_done=False)
+    assert td["next", Keys.SCORE].amax(-1).tolist() == [1.0, 1.0]
+    env.close()
 
 
 @pytest.mark.slow
