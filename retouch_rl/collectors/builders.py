@@ -51,6 +51,7 @@ class CollectorConfig:
     total_frames: int = -1  # -1: until shut down
     seed: int = 0  # worker w's envs are seeded with seed + w
     num_threads: int = 1  # torch threads of the main process while workers run
+    device: str = "cpu"  # policy and env device; naming it spares the collector a per-step cast
     tcp_port: int | None = None  # distributed only; None: a free loopback port
 
     def __post_init__(self) -> None:
@@ -169,7 +170,7 @@ def make_collector(cfg: CollectorConfig, env_cfg: EnvConfig, policy: Any) -> Wor
 
     factories = env_factories(env_cfg, policy, cfg.num_workers, cfg.seed, in_workers=cfg.kind != "single")
     seeds = [f.seed for f in factories]
-    common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames)
+    common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames, device=cfg.device)
     # The env factories add the primer themselves; nothing else is needed from the policy.
     own = dict(auto_register_policy_transforms=False)
 

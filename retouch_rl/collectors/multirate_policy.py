@@ -42,6 +42,8 @@ PENDING_CHUNK = (Keys.POLICY, "pending_chunk")
 PENDING_LATENTS = (Keys.POLICY, "pending_latents")
 # Keys the wrapped policy's full pass writes and we carry across steps (besides CONTEXT).
 _PASS_KEYS = (Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS, Keys.CHUNK)
+# What ``full_pass``/``refine`` read (the contract); only these are handed to the wrapped policy.
+POLICY_INPUTS = (Keys.IMAGES, Keys.INSTRUCTION, Keys.TASK_ID, Keys.PROPRIO, Keys.TACTILE_WINDOW, Keys.POLICY)
 
 
 def clock_key(name: str) -> tuple[str, str]:
@@ -80,6 +82,7 @@ class MultiRatePolicy(TensorDictModuleBase):
         latency: LatencyConfig | None = None,
         control_dt: float = CONTROL_DT,
         seed: int = 0,
+        input_keys: tuple = POLICY_INPUTS,
     ) -> None:
         super().__init__()
         for name in ("full_pass", "refine", "state_spec"):
@@ -91,6 +94,7 @@ class MultiRatePolicy(TensorDictModuleBase):
         S.check_variant(self.schedule, variant)
         self.latency = LatencyModel(latency or LatencyConfig(), control_dt)
         self.seed = int(seed)
+        self.input_keys = tuple(input_keys)
         self._gen: torch.Generator | None = None
         self._state_spec = self._build_state_spec()
         self.in_keys = [Keys.PROPRIO, Keys.TACTILE_WINDOW, *self._state_keys()]
@@ -144,7 +148,8 @@ class MultiRatePolicy(TensorDictModuleBase):
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         unbatched = tensordict.batch_dims == 0
-        work = tensordict.unsqueeze(0) if unbatched else tensordict
+        work = tensordict.select(*self.input_keys, strict=False)  # shallow: no copy of the tensors
+        work = work.unsqueeze(0) if unbatched else work
         if work.batch_dims != 1:
             raise ValueError(f"tensordict: expected batch_size (B,) or (), got {tuple(tensordict.batch_size)}")
         state = work.get(Keys.POLICY).copy()  # shallow: entries get replaced, never written into
@@ -182,7 +187,7 @@ class MultiRatePolicy(TensorDictModuleBase):
             state.set(key[1], torch.where(m, state.get(pending[1]), now))
 
     def _select(self, work: TensorDictBase, state: TensorDictBase, idx: torch.Tensor | None) -> TensorDictBase:
-        """The envs ``idx`` of the step td, with the current (partly updated) state."""
+        """The envs ``idx`` of the policy inputs, with the current (partly updated) state."""
         view = work.copy().set(Keys.POLICY, state.copy())
         return view if idx is None else view[idx]
 

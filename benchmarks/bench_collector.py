@@ -1,0 +1,160 @@
+"""Collector speed and the sim-time cost of each execution schedule (issue 7, Speed).
+
+    python benchmarks/bench_collector.py [--steps 600] [--task ButtonPress]
+
+Prints three tables:
+1. frames/s of the multi-rate policy (tiny preset, fixed paper latency, 1 env, no rendering: the
+   views are blank primed frames) under ``Collector`` vs a hand-written loop making the same env and
+   policy calls, interleaved in the same run, and their ratio (target >= 0.9);
+2. frames/s of ``MultiSyncCollector`` with 2 workers vs 1 (start-up excluded);
+3. the full model's sim-time cost per 16-step chunk under each schedule, with the paper's fixed
+   latency and with the ``small`` preset's measured latency on this machine.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import TensorDictPrimer, TransformedEnv
+
+from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, make_collector
+from retouch_rl.collectors.latency import LatencyConfig
+from retouch_rl.collectors.multirate_policy import MultiRatePolicy
+from retouch_rl.collectors.schedules import SCHEDULE_NAMES
+from retouch_rl.modules.configuration import PolicyConfig
+from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.schema import HORIZON, VIEWS, Keys
+
+
+def blank_views(size: int) -> TensorDictPrimer:
+    """Constant black camera frames, so the policy runs without rendering."""
+    spec = Composite({Keys.IMAGES: Composite({v: Unbounded((size, size, 3), dtype=torch.uint8) for v in VIEWS})})
+    return TensorDictPrimer(spec, expand_specs=True)
+
+
+def make_policy(preset: str, schedule: str = "blocking", latency: LatencyConfig | None = None) -> MultiRatePolicy:
+    torch.manual_seed(0)
+    model = ReTouchPolicy(PolicyConfig.preset(preset)).eval()
+    return MultiRatePolicy(model, schedule, latency=latency or LatencyConfig.preset("paper"))
+
+
+def make_unrendered_env(task: str, policy: MultiRatePolicy, image_size: int, seed: int = 0):
+    from retouch_rl.envs import make_env
+
+    env = make_env(task, render=False, seed=seed)
+    return TransformedEnv(env, blank_views(image_size)).append_transform(policy.make_tensordict_primer())
+
+
+def hand_loop(env, policy, steps: int) -> float:
+    td = env.reset()
+    start = time.perf_counter()
+    for _ in range(steps):
+        td = policy(td)
+        _, td = env.step_and_maybe_reset(td)
+    return steps / (time.perf_counter() - start)
+
+
+def collector_run(env, policy, steps: int) -> float:
+    c = Collector(env, policy, frames_per_batch=steps // 4, total_frames=steps, device="cpu",
+                  auto_register_policy_transforms=False)
+    start = time.perf_counter()
+    for _ in c:
+        pass
+    fps = steps / (time.perf_counter() - start)
+    c.shutdown(close_env=False)
+    return fps
+
+
+def collector_vs_loop(task: str, steps: int, repeats: int) -> None:
+    policy = make_policy("tiny")
+    size = policy.policy.cfg.image_size
+    env = make_unrendered_env(task, policy, size)
+    hand_loop(env, policy, 50)  # warm-up
+    loops, colls = [], []
+    for _ in range(repeats):  # interleaved, so machine load hits both alike
+        loops.append(hand_loop(env, policy, steps))
+        colls.append(collector_run(env, policy, steps))
+    loop, coll = statistics.median(loops), statistics.median(colls)
+    print("\n| tiny, fixed latency, 1 env, no rendering | frames/s (median of %d) |" % repeats)
+    print("|---|---|")
+    print(f"| hand-written loop | {loop:.1f} |")
+    print(f"| Collector | {coll:.1f} |")
+    print(f"| ratio Collector / loop | {coll / loop:.3f} |")
+
+
+def workers_scaling(task: str, frames: int) -> None:
+    rows = []
+    for workers in (1, 2):
+        policy = make_policy("tiny")
+        env_cfg = EnvConfig(task=task, render=True, image_size=policy.policy.cfg.image_size)
+        cfg = CollectorConfig(kind="multi_sync", num_workers=workers, frames_per_batch=frames // 4 * workers,
+                              total_frames=frames * workers)
+        c = make_collector(cfg, env_cfg, policy)
+        it = iter(c)
+        next(it)  # start-up and the first batch are not timed
+        start, n = time.perf_counter(), 0
+        for batch in it:
+            n += batch.numel()
+        rows.append((workers, n / (time.perf_counter() - start)))
+        c.shutdown()
+    print("\n| MultiSyncCollector, tiny, rendered 32x32 | frames/s |")
+    print("|---|---|")
+    for w, fps in rows:
+        print(f"| {w} worker{'s' if w > 1 else ''} | {fps:.1f} |")
+    print(f"| ratio 2 / 1 | {rows[1][1] / rows[0][1]:.3f} |")
+
+
+def chunk_cost(task: str, preset: str, latency: LatencyConfig, chunks: int = 3) -> dict[str, float]:
+    """Per schedule: mean control steps per complete chunk (16 executed + held), from episode start."""
+    out = {}
+    for schedule in SCHEDULE_NAMES:
+        policy = make_policy(preset, schedule, latency)
+        env = make_unrendered_env(task, policy, policy.policy.cfg.image_size)
+        td, costs, steps, prev = env.reset(), [], 0, 0
+        while len(costs) < chunks:
+            td = policy(td)
+            steps += 1
+            phase = int(td[Keys.PHASE])
+            if prev == HORIZON - 1 and phase == 0:  # the clock rolled over: a chunk is complete
+                costs.append(steps)
+                steps = 0
+            prev = phase
+            _, td = env.step_and_maybe_reset(td)
+            if int(td[Keys.PHASE]) != phase:
+                steps, prev = 0, 0  # the episode reset mid-chunk: that chunk does not count
+        out[schedule] = statistics.mean(costs)
+    return out
+
+
+def schedule_costs(task: str) -> None:
+    dt_ms = 20.0
+    paper = chunk_cost(task, "small", LatencyConfig.preset("paper"))
+    measured = chunk_cost(task, "small", LatencyConfig(mode="measured"))
+    print("\n| schedule | steps/chunk (paper latency) | sim ms/chunk | steps/chunk (small, measured) | sim ms/chunk |")
+    print("|---|---|---|---|---|")
+    for s in SCHEDULE_NAMES:
+        a, b = paper[s], measured[s]
+        print(f"| {s} | {a:.1f} | {a * dt_ms:.0f} | {b:.1f} | {b * dt_ms:.0f} |")
+    print(f"(a chunk executes {HORIZON} actions = {HORIZON * dt_ms:.0f} ms; the rest is held while inference runs)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="ButtonPress")
+    parser.add_argument("--steps", type=int, default=600)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--skip-workers", action="store_true")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    collector_vs_loop(args.task, args.steps, args.repeats)
+    if not args.skip_workers:
+        workers_scaling(args.task, args.steps)
+    schedule_costs(args.task)
+
+
+if __name__ == "__main__":
+    main()
