@@ -14,7 +14,7 @@ Physics: the bulb is rubber, with a softer contact (``BULB_SOLREF``) than the ri
 dropper is hollow (``HOLLOW_INERTIA``). Both keep a hard squeeze on this light body stable.
 
 Randomized per episode (seeded): holder, source and beaker positions, liquid level, dropper mass,
-bulb friction and squeeze threshold (40-55 N on the pads; the images do not show it). The beaker
+bulb friction and squeeze threshold (32-48 N on the pads; the images do not show it). The beaker
 is transparent.
 Setting ``lighting``: the two scene lights and the headlight change colour, brightness and
 direction during the episode (random phases and frequencies per episode).
@@ -41,7 +41,7 @@ TIP_BELOW = BULB_HALF + 2 * TUBE_HALF  # tip below the bulb centre
 BULB_SOLREF = 0.01  # s, contact time constant of the rubber bulb
 CAPACITY = 1.0  # ml
 RATE = 2.5  # ml/s through a squeezed bulb
-SQUEEZE_RANGE = (40.0, 55.0)  # N on the pads, bulb threshold
+SQUEEZE_RANGE = (32.0, 48.0)  # N on the pads, bulb threshold
 MASS_RANGE = (0.03, 0.08)  # kg
 HOLLOW_INERTIA = 2.0  # inertia / that of a solid of the same shape and mass
 # Holder: a post with a square well that keeps the dropper upright, bulb resting on its top.
@@ -61,7 +61,7 @@ GRASP_UP = 0.002  # m: the grasp centre sits this far above the bulb centre
 GRASP_DEPTH = 0.042  # m: the grasp centre lies this far in front of the hand's axis (palmar)
 CLOSE = hand_posture(index_mcp=1.5, index_pip=1.5, middle_mcp=1.5, middle_pip=1.5,
                      ring_mcp=1.5, ring_pip=1.5, little_mcp=1.5, little_pip=1.5)
-LIGHT_GRIP = 0.08  # rad: a holding grip commands the fingers this far past where they are
+LIGHT_GRIP = 0.06  # rad: a holding grip commands the fingers this far past where they are
 APPROACH_Y = -0.07  # m: the pre-grasp stands off the bulb on the -y side (the palm faces +y)
 HOVER_LOW, HOVER_HIGH = (0.35, -0.3), (0.75, 0.3)  # xy box where the hand waits by a fallen dropper
 CRUISE = 0.06  # m: the tip travels this high above the taller vessel's rim
