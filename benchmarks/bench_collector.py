@@ -6,7 +6,7 @@ Prints three tables:
 1. frames/s of the multi-rate policy (tiny preset, fixed paper latency, 1 env, no rendering: the
    views are blank primed frames) under ``Collector`` vs a hand-written loop making the same env and
    policy calls, interleaved in the same run, and their ratio (target >= 0.9);
-2. frames/s of ``MultiSyncCollector`` with 2 workers vs 1 (start-up excluded);
+2. frames/s with 2 workers (``MultiSyncCollector``) vs 1 (``Collector``), start-up excluded;
 3. the full model's sim-time cost per 16-step chunk under each schedule, with the paper's fixed
    latency and with the ``small`` preset's measured latency on this machine.
 """
@@ -87,11 +87,16 @@ def collector_vs_loop(task: str, steps: int, repeats: int) -> None:
 
 
 def workers_scaling(task: str, frames: int) -> None:
+    """Rendered envs: ``Collector`` (1 env in this process) vs ``MultiSyncCollector`` with 2 workers.
+
+    (TorchRL 0.14 cannot run a 1-worker multi-process collector with string observations, so the
+    in-process collector is the 1-worker reference.)
+    """
     rows = []
-    for workers in (1, 2):
+    for kind, workers in (("single", 1), ("multi_sync", 2)):
         policy = make_policy("tiny")
         env_cfg = EnvConfig(task=task, render=True, image_size=policy.policy.cfg.image_size)
-        cfg = CollectorConfig(kind="multi_sync", num_workers=workers, frames_per_batch=frames // 4 * workers,
+        cfg = CollectorConfig(kind=kind, num_workers=workers, frames_per_batch=frames // 4 * workers,
                               total_frames=frames * workers)
         c = make_collector(cfg, env_cfg, policy)
         it = iter(c)
@@ -99,13 +104,13 @@ def workers_scaling(task: str, frames: int) -> None:
         start, n = time.perf_counter(), 0
         for batch in it:
             n += batch.numel()
-        rows.append((workers, n / (time.perf_counter() - start)))
+        rows.append((f"{kind}, {workers} worker{'s' if workers > 1 else ''}", n / (time.perf_counter() - start)))
         c.shutdown()
-    print("\n| MultiSyncCollector, tiny, rendered 32x32 | frames/s |")
+    print("\n| tiny, rendered 32x32, fixed latency | frames/s |")
     print("|---|---|")
-    for w, fps in rows:
-        print(f"| {w} worker{'s' if w > 1 else ''} | {fps:.1f} |")
-    print(f"| ratio 2 / 1 | {rows[1][1] / rows[0][1]:.3f} |")
+    for name, fps in rows:
+        print(f"| {name} | {fps:.1f} |")
+    print(f"| ratio 2 workers / 1 | {rows[1][1] / rows[0][1]:.3f} |")
 
 
 def chunk_cost(task: str, preset: str, latency: LatencyConfig, chunks: int = 3) -> dict[str, float]:

@@ -96,7 +96,7 @@ def test_worker_crash_names_the_worker_and_its_seed_instead_of_hanging():
     policy = multirate()
     start = time.monotonic()
     with pytest.raises(WorkerCrash, match=r"worker 0 \(env seed 10\) crashed.*not_a_setting"):
-        c = make_collector(CollectorConfig(kind="multi_sync", num_workers=1, frames_per_batch=20, seed=10),
+        c = make_collector(CollectorConfig(kind="multi_sync", num_workers=2, frames_per_batch=20, seed=10),
                            EnvConfig(task="ButtonPress", setting="not_a_setting"), policy)
         c.shutdown()
     assert time.monotonic() - start < 60
@@ -107,3 +107,5 @@ def test_collector_config_rejects_bad_values():
         CollectorConfig(kind="threads")
     with pytest.raises(ValueError, match="collector.num_workers"):
         CollectorConfig(kind="single", num_workers=2)
+    with pytest.raises(ValueError, match="kind=single"):
+        CollectorConfig(kind="multi_sync", num_workers=1)

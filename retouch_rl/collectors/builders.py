@@ -61,6 +61,10 @@ class CollectorConfig:
             raise ValueError(f"collector.num_workers: expected >= 1, got {self.num_workers}")
         if self.kind == "single" and self.num_workers != 1:
             raise ValueError("collector.num_workers: the 'single' collector runs exactly 1 worker")
+        if self.kind in ("multi_sync", "multi_async") and self.num_workers < 2:
+            # Measured with TorchRL 0.14.1: a 1-worker multi-process collector fails to send its first
+            # batch (the string observation cannot be pickled) and waits forever.
+            raise ValueError(f"collector.num_workers: {self.kind} needs >= 2 workers; use kind=single for one")
         if self.frames_per_batch < self.num_workers:
             raise ValueError(
                 f"collector.frames_per_batch: expected >= num_workers ({self.num_workers}), "

@@ -1,0 +1,100 @@
+"""Run the whole main job on a 2-core CPU: collect, pretrain the TPE, train, evaluate, print the table.
+
+``retouch-rl quickstart [task=ButtonPress] [seed=0] [out_dir=...]`` runs, each stage with its
+progress bar:
+
+1. ``collect``: scripted-expert demonstrations of ``task`` (``episodes`` successes);
+2. ``pretrain-tpe``: stage 1 of the Tactile-Patch Encoder on them;
+3. ``train``: the ``small`` policy from that encoder;
+4. evaluation by the rubric over ``rollouts`` seeded rollouts, with the ``blocking`` schedule and
+   with ``no_intra_chunk`` for contrast (fixed paper latency, so the numbers repeat by seed);
+5. the paper-style table of both, saved as ``quickstart_scores.md``.
+
+Every size is in ``configs/quickstart.yaml``. The stages are the repository's own recipes, found by
+name as the CLI finds them and run with their own configs composed with the overrides below.
+"""
+from __future__ import annotations
+
+import importlib
+import time
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from retouch_rl.collectors.evaluation import EvalPlan, evaluate
+from retouch_rl.collectors.latency import LatencyConfig
+from retouch_rl.collectors.multirate_policy import MultiRatePolicy
+from retouch_rl.collectors.policy_loading import load_policy
+
+CONFIG_MODULE = "retouch_rl.configs"
+
+
+def compose(recipe: str, overrides: list[str]) -> DictConfig:
+    """A recipe's Hydra config with ``overrides``, inside or outside a running Hydra app."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    if GlobalHydra.instance().is_initialized():
+        return hydra_compose(config_name=recipe, overrides=overrides)
+    with initialize_config_module(config_module=CONFIG_MODULE, version_base="1.3"):
+        return hydra_compose(config_name=recipe, overrides=overrides)
+
+
+def run_stage(recipe: str, overrides: list[str]) -> float:
+    """Run recipe ``recipe`` (module ``retouch_rl.recipes.<recipe>``) and return its wall time."""
+    print(f"\n== {recipe.replace('_', '-')} " + " ".join(overrides), flush=True)
+    cfg = compose(recipe, overrides)
+    start = time.monotonic()
+    importlib.import_module(f"retouch_rl.recipes.{recipe}").main(cfg)
+    return time.monotonic() - start
+
+
+def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
+    """The command line of each training stage."""
+    demos, tpe, train = out / "demos", out / "pretrain_tpe", out / "train"
+    common = [f"seed={cfg.seed}", "logger=none", f"progress={str(cfg.progress).lower()}", "device=cpu"]
+    return {
+        "collect": [f"task={cfg.task}", f"episodes={cfg.episodes}", f"out={demos}", f"image_size={cfg.image_size}",
+                    f"num_workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"],
+        "pretrain_tpe": [f"data.dir={demos}", f"model={cfg.preset}", f"steps={cfg.tpe_steps}", f"out_dir={tpe}",
+                         f"ckpt_every={cfg.tpe_steps}", f"eval_every={cfg.tpe_steps}", "log_every=10",
+                         "num_threads=1", *common],
+        "train": [f"data.dir={demos}", f"model={cfg.preset}", f"steps={cfg.train_steps}", f"out_dir={train}",
+                  f"batch_size={cfg.batch_size}", f"tpe_init={tpe / 'encoder.safetensors'}",
+                  f"freeze_tpe_steps={cfg.freeze_tpe_steps}", f"ckpt_every={cfg.train_steps}",
+                  f"eval_every={cfg.train_steps}", "log_every=10", f"optim={cfg.optim_preset}", *common],
+    }
+
+
+def main(cfg: DictConfig) -> None:
+    import torch
+
+    torch.set_num_threads(int(cfg.num_threads))
+    out = Path(cfg.out_dir) if cfg.out_dir else Path.cwd()
+    out.mkdir(parents=True, exist_ok=True)
+    times = {}
+    for recipe, overrides in stage_overrides(cfg, out).items():
+        times[recipe] = run_stage(recipe, overrides)
+    model = load_policy(out / "train" / "policy.safetensors")
+    latency = LatencyConfig.preset(str(cfg.latency))
+    tables = []
+    for schedule in ("blocking", "no_intra_chunk"):
+        start = time.monotonic()
+        print(f"\n== evaluate schedule={schedule} rollouts={cfg.rollouts}", flush=True)
+        plan = EvalPlan(plan={"standard": [str(cfg.task)]}, rollouts=int(cfg.rollouts), seed=int(cfg.seed),
+                        image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
+                        out_dir=out / "eval" / schedule)
+        tables.append(evaluate(
+            lambda: MultiRatePolicy(model, schedule, latency=latency, seed=int(cfg.seed)), plan,
+            label=f"{cfg.preset}-{schedule}", progress=print,
+        ))
+        times[f"evaluate {schedule}"] = time.monotonic() - start
+    lines = tables[0].markdown().splitlines() + tables[1].markdown().splitlines()[2:]
+    text = "\n".join(lines)
+    (out / "quickstart_scores.md").write_text(text + "\n")
+    print("\n" + text)
+    print("\nstage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
+    blocking = tables[0].macro("standard")
+    print(f"mean score, blocking, {cfg.rollouts} rollouts, seed {cfg.seed}: {blocking:.3f}")
+    OmegaConf.save(cfg, out / "quickstart_config.yaml")
