@@ -135,3 +135,33 @@ def test_evaluate_rejects_a_variant_that_cannot_run_the_schedule(tmp_path):
     cfg.checkpoint, cfg.schedule, cfg.tasks, cfg.out_dir = str(export), "fixed_latents", "ButtonPress", str(tmp_path)
     with pytest.raises(ValueError, match="fixed_latents.*no_future_tactile"):
         evaluate.main(cfg)
+
+
+def test_evaluate_a_checkpoint_under_two_schedules_repeats_by_seed(tmp_path):
+    from retouch_rl.recipes import evaluate
+
+    torch.manual_seed(0)
+    export = ReTouchPolicy(PolicyConfig.preset("tiny")).export_deployable(tmp_path / "policy.safetensors")
+    means = {}
+    for run, schedule in (("a", "blocking"), ("b", "blocking"), ("c", "nonblocking")):
+        cfg = OmegaConf.load("configs/evaluate.yaml")
+        cfg.checkpoint, cfg.schedule, cfg.tasks, cfg.rollouts = str(export), schedule, "ButtonPress", 2
+        cfg.image_size, cfg.videos, cfg.max_steps, cfg.out_dir = 32, 0, 30, str(tmp_path / run)
+        evaluate.main(cfg)
+        means[run] = json.loads((tmp_path / run / "scores.json").read_text())
+    assert means["a"]["scores"] == means["b"]["scores"]  # fixed latency + seeds: the same rollouts
+    assert means["c"]["label"] == "full-nonblocking"
+
+
+@pytest.mark.slow
+def test_quickstart_runs_every_stage_at_tiny_size(tmp_path):
+    from retouch_rl.recipes import quickstart
+
+    cfg = quickstart.compose("quickstart", [
+        "preset=tiny", "optim_preset=tiny", "episodes=3", "image_size=32", "tpe_steps=10", "train_steps=10",
+        "freeze_tpe_steps=5", "rollouts=2", "max_steps=60", f"out_dir={tmp_path}", "progress=false",
+    ])
+    quickstart.main(cfg)
+    text = (tmp_path / "quickstart_scores.md").read_text()
+    assert "| tiny-blocking | standard |" in text and "| tiny-no_intra_chunk | standard |" in text
+    assert (tmp_path / "train" / "policy.safetensors" / "model.safetensors").is_file()
