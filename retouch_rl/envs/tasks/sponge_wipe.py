@@ -32,7 +32,7 @@ N_MARKS, MARK_RADIUS = 3, 0.012
 MARK_REGION = (0.07, 0.11)  # marks lie within +-x, +-y of the board centre
 MARK_SPACING = 0.06  # m, minimum distance between two marks
 WIPE_FORCE = 3.0  # N, sponge-on-board normal force that wipes a mark
-BOARD_X, BOARD_Y = (0.50, 0.56), (-0.04, 0.04)
+BOARD_X, BOARD_Y = (0.53, 0.58), (-0.04, 0.04)  # the sponge and marks stay >= 0.46 m out: within reach, palm down
 PITCH = 0.45  # straight finger pads face down
 PRESS_FORCE = 8.0  # N, the expert's target sponge-board force
 SPEED = 0.004  # m per control step while wiping (0.2 m/s)
