@@ -14,6 +14,11 @@ table. Each step it reads the sponge's pose, the marks left and the sponge-board
 the sponge it flies above it and descends onto it; on it, it regulates the pressing force by the
 fingertip height and drags the sponge toward the nearest remaining mark. A sponge that slid out
 from under the fingers is approached again.
+
+Physics: the board and the sponge's underside are slippery (friction 0.2-0.4; the fingers grip
+the sponge at their 1.0, a pair taking the larger), the sponge is a little soft (solref 10 ms),
+and the task switches the model to MuJoCo's ``implicit`` integrator (a spinning free sponge
+diverges under ``implicitfast``; see ``build``).
 """
 from __future__ import annotations
 
