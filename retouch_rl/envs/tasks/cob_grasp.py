@@ -110,6 +110,7 @@ class CobGrasp(Task):
         self.body = sim.body_id("cob")
         self.geom = sim.geom_id("cob")
         self.qadr = int(m.jnt_qposadr[sim.joint_id("cob")])
+        self.dof = int(m.jnt_dofadr[sim.joint_id("cob")])
         hand_bodies = [b for b in sim._robot_bodies() if b >= m.body("hand").id]
         self.hand_geom = np.isin(m.geom_bodyid, hand_bodies)
         self.pads = {f: sim.geom_id(f"{f}_pad") for f in ("thumb", "index", "middle")}
@@ -199,7 +200,8 @@ class CobGrasp(Task):
             # Pinched: lift until the cob's base is LIFT_TARGET above the pedestal, however far it slipped.
             goal = pinch + np.array([0.0, 0.0, LIFT_TARGET - self.base_lift(sim)])
             return go(step_toward(pinch, goal, 0.004), self.squeeze(sim))
-        if tilt > MAX_TILT - 0.05:  # still settling after a release: wait just above it, open
+        settling = np.linalg.norm(d.qvel[self.dof: self.dof + 6]) > 0.05
+        if tilt > MAX_TILT - 0.05 and settling:  # still settling after a release: wait just above it, open
             return go(step_toward(pinch, grasp + [0, 0, 0.03], 0.006), OPEN_PINCH)
         if np.linalg.norm(pinch - grasp) < 0.006:
             return go(grasp, self.squeeze(sim))  # at the cob: close the pinch
