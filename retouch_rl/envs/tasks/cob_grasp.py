@@ -203,9 +203,11 @@ class CobGrasp(Task):
         settling = np.linalg.norm(d.qvel[self.dof: self.dof + 6]) > 0.05
         if tilt > MAX_TILT - 0.05 and settling:  # still settling after a release: wait just above it, open
             return go(step_toward(pinch, grasp + [0, 0, 0.03], 0.006), OPEN_PINCH)
-        if np.linalg.norm(pinch - grasp) < 0.006:
-            return go(grasp, self.squeeze(sim))  # at the cob: close the pinch
         hand_open = np.abs(sim.proprio[6:] - OPEN_PINCH).max() < 0.3
+        near = np.linalg.norm(pinch - grasp)
+        if near < 0.006 or (near < 0.015 and not hand_open and tilt < MAX_TILT):
+            # At the cob, or it just slipped from the half-closed pinch: close on it where it is.
+            return go(step_toward(pinch, grasp, 0.006), self.squeeze(sim))
         cruise = top[2] + 0.05
         if hand_open and lateral < 0.006 and pinch[2] < cruise + 0.01:
             return go(step_toward(pinch, grasp, 0.006), OPEN_PINCH)  # straight down onto the cob
