@@ -71,10 +71,16 @@ def run_rollouts(
     max_steps: int,
     keep: int = 0,
     before_rollout: Callable[[int], None] | None = None,
+    desc: str | None = None,
 ) -> tuple[list[float], list[TensorDictBase]]:
-    """Run ``rollouts`` seeded episodes (seed + i); return their scores and the first ``keep`` rollouts."""
+    """Run ``rollouts`` seeded episodes (seed + i); return their scores and the first ``keep`` rollouts.
+
+    ``desc`` shows a progress bar with that label.
+    """
+    from tqdm import tqdm
+
     scores, kept = [], []
-    for i in range(rollouts):
+    for i in tqdm(range(rollouts), desc=desc, disable=desc is None, unit="rollout"):
         env.set_seed(seed + i)
         if before_rollout is not None:
             before_rollout(seed + i)
@@ -177,7 +183,8 @@ def evaluate(
             dt = float(getattr(env, "control_dt", CONTROL_DT))
             steps = plan.max_steps or max_rollout_steps(task, dt)
             scores, kept = run_rollouts(env, policy, rollouts=plan.rollouts, seed=plan.seed, max_steps=steps,
-                                        keep=plan.videos if render else 0, before_rollout=reset_rng)
+                                        keep=plan.videos if render else 0, before_rollout=reset_rng,
+                                        desc=f"{label} {task}/{setting}" if progress is not None else None)
             env.close()
             table.add(setting, task, scores)
             for i, td in enumerate(kept):
