@@ -66,6 +66,9 @@ class MultiViewRenderer:
 
     def close(self) -> None:
         if self._ctx is not None:
+            # MjrContext.free deletes GL objects in the *current* context: make it ours, or a
+            # newer renderer's buffers (same ids) are freed and it renders black.
+            self._ctx.make_current()
             self._con.free()
             self._ctx.free()
             self._ctx = None
