@@ -1,12 +1,12 @@
 """Collector speed and the sim-time cost of each execution schedule (issue 7, Speed).
 
-    python benchmarks/bench_collector.py [--steps 600] [--task ButtonPress]
+    python benchmarks/bench_collector.py [--steps 600] [--task ButtonPress] [--workers]
 
 Prints three tables:
 1. frames/s of the multi-rate policy (tiny preset, fixed paper latency, 1 env, no rendering: the
    views are blank primed frames) under ``Collector`` vs a hand-written loop making the same env and
    policy calls, interleaved in the same run, and their ratio (target >= 0.9);
-2. frames/s with 2 workers (``MultiSyncCollector``) vs 1 (``Collector``), start-up excluded;
+2. with ``--workers``: frames/s with 2 workers (``MultiSyncCollector``) vs 1 (``Collector``);
 3. the full model's sim-time cost per 16-step chunk under each schedule, with the paper's fixed
    latency and with the ``small`` preset's measured latency on this machine.
 """
@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import subprocess
+import sys
 import time
 
 import torch
@@ -86,26 +88,37 @@ def collector_vs_loop(task: str, steps: int, repeats: int) -> None:
     print(f"| ratio Collector / loop | {coll / loop:.3f} |")
 
 
+def worker_fps(kind: str, workers: int, task: str, frames: int) -> float:
+    """Frames/s of one collector kind with rendered envs, start-up and first batch excluded."""
+    policy = make_policy("tiny")
+    env_cfg = EnvConfig(task=task, render=True, image_size=policy.policy.cfg.image_size)
+    # 26 steps per worker and batch: the first batch (sent through a queue, not shared memory)
+    # must not hold an episode reset, see docs/execution.md "Known limits".
+    cfg = CollectorConfig(kind=kind, num_workers=workers, frames_per_batch=26 * workers,
+                          total_frames=max(frames, 26 * 4) * workers)
+    c = make_collector(cfg, env_cfg, policy)
+    it = iter(c)
+    next(it)
+    start, n = time.perf_counter(), 0
+    for batch in it:
+        n += batch.numel()
+    fps = n / (time.perf_counter() - start)
+    c.shutdown()
+    return fps
+
+
 def workers_scaling(task: str, frames: int) -> None:
     """Rendered envs: ``Collector`` (1 env in this process) vs ``MultiSyncCollector`` with 2 workers.
 
-    (TorchRL 0.14 cannot run a 1-worker multi-process collector with string observations, so the
-    in-process collector is the 1-worker reference.)
+    Each runs in a fresh process: after an in-process collector has run, TorchRL 0.14's
+    multi-process collector could not send its first batch here. (A 1-worker multi-process collector
+    cannot run with string observations at all, so the in-process collector is the reference.)
     """
     rows = []
     for kind, workers in (("single", 1), ("multi_sync", 2)):
-        policy = make_policy("tiny")
-        env_cfg = EnvConfig(task=task, render=True, image_size=policy.policy.cfg.image_size)
-        cfg = CollectorConfig(kind=kind, num_workers=workers, frames_per_batch=frames // 4 * workers,
-                              total_frames=frames * workers)
-        c = make_collector(cfg, env_cfg, policy)
-        it = iter(c)
-        next(it)  # start-up and the first batch are not timed
-        start, n = time.perf_counter(), 0
-        for batch in it:
-            n += batch.numel()
-        rows.append((f"{kind}, {workers} worker{'s' if workers > 1 else ''}", n / (time.perf_counter() - start)))
-        c.shutdown()
+        out = subprocess.run([sys.executable, __file__, "--only-workers", kind, "--task", task, "--steps", str(frames)],
+                             capture_output=True, text=True, timeout=300, check=True).stdout
+        rows.append((f"{kind}, {workers} worker{'s' if workers > 1 else ''}", float(out.strip().splitlines()[-1])))
     print("\n| tiny, rendered 32x32, fixed latency | frames/s |")
     print("|---|---|")
     for name, fps in rows:
@@ -152,11 +165,17 @@ def main() -> None:
     parser.add_argument("--task", default="ButtonPress")
     parser.add_argument("--steps", type=int, default=600)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--skip-workers", action="store_true")
+    parser.add_argument("--workers", action="store_true", help="also time 2 workers vs 1 (see docs/execution.md)")
+    parser.add_argument("--skip-loop", action="store_true")
+    parser.add_argument("--only-workers", choices=("single", "multi_sync"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(1)
-    collector_vs_loop(args.task, args.steps, args.repeats)
-    if not args.skip_workers:
+    if args.only_workers:
+        print(worker_fps(args.only_workers, 1 if args.only_workers == "single" else 2, args.task, args.steps))
+        return
+    if not args.skip_loop:
+        collector_vs_loop(args.task, args.steps, args.repeats)
+    if args.workers:
         workers_scaling(args.task, args.steps)
     schedule_costs(args.task)
 
