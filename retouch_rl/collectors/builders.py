@@ -51,7 +51,10 @@ class CollectorConfig:
     total_frames: int = -1  # -1: until shut down
     seed: int = 0  # worker w's envs are seeded with seed + w
     num_threads: int = 1  # torch threads of the main process while workers run
-    device: str = "cpu"  # policy and env device; naming it spares the collector a per-step cast
+    # Policy and env device. None (default) lets TorchRL infer it: naming one, even "cpu", makes
+    # TorchRL 0.14's multi-process collectors share the string instruction as an mp.Array that
+    # their queue cannot pickle, and the first batch never arrives.
+    device: str | None = None
     tcp_port: int | None = None  # distributed only; None: a free loopback port
 
     def __post_init__(self) -> None:
