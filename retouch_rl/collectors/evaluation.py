@@ -8,7 +8,6 @@ percent, and the macro average over the row's tasks.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
@@ -16,6 +15,7 @@ from typing import Callable, Sequence
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
+from retouch_rl.atomic import write_text_atomic
 from retouch_rl.schema import Keys
 
 # Rollout timeouts in seconds [SPEC 7]; the env truncates by itself, this bounds the loop.
@@ -126,11 +126,7 @@ class ScoreTable:
                    "macro": {s: self.macro(s) for s in self.scores}}
         paths = []
         for suffix, text in ((".md", self.markdown() + "\n"), (".json", json.dumps(payload, indent=2))):
-            path = out_dir / f"{name}{suffix}"
-            tmp = path.with_suffix(suffix + ".tmp")
-            tmp.write_text(text)
-            os.replace(tmp, path)
-            paths.append(path)
+            paths.append(write_text_atomic(out_dir / f"{name}{suffix}", text))
         return paths[0], paths[1]
 
 

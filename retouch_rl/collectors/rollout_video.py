@@ -6,7 +6,6 @@ score and sim time written in the corner.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import imageio.v2 as imageio
@@ -15,6 +14,7 @@ import torch
 from matplotlib import colormaps
 from PIL import Image, ImageDraw
 
+from retouch_rl.atomic import atomic_path
 from retouch_rl.schema import NUM_FINGERS, VIEWS, Keys
 
 PAD_ROWS, PAD_COLS = 12, 10  # taxel j = row * 10 + col [layout]
@@ -63,9 +63,8 @@ def write_rollout_video(rollout, path: str | Path, control_dt: float, every: int
                 t,
             )
         )
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
     fps = max(1, round(1.0 / (control_dt * every)))
-    # H.264 wants even sizes: frames are padded up to a multiple of 2 pixels.
-    imageio.mimwrite(tmp, frames, fps=fps, macro_block_size=2)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        # H.264 wants even sizes: frames are padded up to a multiple of 2 pixels.
+        imageio.mimwrite(tmp, frames, fps=fps, macro_block_size=2)
     return path

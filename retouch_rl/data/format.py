@@ -22,10 +22,9 @@ with ``.tmp-`` and are ignored by readers.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 
+from retouch_rl.atomic import write_text_atomic
 from ..schema import SCHEMA_VERSION, STATE_DIM, TACTILE_FRAME, VIEWS
 
 FORMAT_NAME = "retouch-rl demonstrations"
@@ -84,18 +83,7 @@ def read_json(path: Path, what: str) -> dict:
 
 def write_json_atomic(path: Path, data: dict) -> None:
     """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=TMP_PREFIX, suffix=".json", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True), prefix=TMP_PREFIX)
 
 
 def check_schema_version(meta: dict, path: Path) -> None:

@@ -13,8 +13,6 @@ proprio at the chunk start. The training losses live in ``objectives/policy_loss
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -24,6 +22,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from retouch_rl.atomic import atomic_path
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.action_expert import ActionExpert
 from retouch_rl.modules.configuration import PolicyConfig
@@ -314,11 +313,5 @@ def _batched(td: TensorDict, fn) -> TensorDict:
 
 
 def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_path(path) as tmp:
+        write(str(tmp))

@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -29,6 +27,7 @@ from safetensors.torch import load_file, save_file
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from retouch_rl.atomic import atomic_path
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.tactile_descriptors import DESCRIPTOR_DIM, PatchStatistics, patch_statistics
 from retouch_rl.schema import FORCE_AXES, HISTORY, HORIZON, SEGMENT, Keys, check_tensor
@@ -209,16 +208,9 @@ class TactilePatchEncoder(nn.Module):
     def save(self, path: str | Path) -> Path:
         """Write the encoder's weights and normalization (no heads) as safetensors, atomically."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
+        with atomic_path(path) as tmp:
             save_file(tensors, tmp, metadata=self.metadata())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.remove(tmp)
         return path
 
     def load_pretrained(self, path: str | Path) -> "TactilePatchEncoder":

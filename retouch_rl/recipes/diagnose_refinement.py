@@ -20,7 +20,6 @@ Prints the paper's table, writes it as markdown + JSON and plots it like the pap
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from omegaconf import DictConfig
 
+from retouch_rl.atomic import atomic_path, write_text_atomic
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.schema import ARM_DOF, HORIZON, NUM_FINGERS, REFINE_OFFSETS, SEGMENT, STATE_DIM, Keys
@@ -181,10 +181,9 @@ def plot(results: dict, path: Path) -> Path:
         ax.set(title=f"ReTouch vs One-shot: {title}", xlabel="offset", ylabel="relative change (%)", xticks=offsets)
         ax.legend()
     fig.tight_layout()
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=120)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
@@ -204,7 +203,5 @@ def main(cfg: DictConfig) -> None:
     out.mkdir(parents=True, exist_ok=True)
     for name, body in (("refinement_diagnostic.md", text + "\n"),
                        ("refinement_diagnostic.json", json.dumps({str(k): v for k, v in results.items()}, indent=2))):
-        tmp = out / (name + ".tmp")
-        tmp.write_text(body)
-        os.replace(tmp, out / name)
+        write_text_atomic(out / name, body)
     print(f"plot: {plot(results, out / 'refinement_diagnostic.png')}")

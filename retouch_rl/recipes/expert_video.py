@@ -6,13 +6,13 @@ rubric credit so far as a curve (green once the task is complete).
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
 from omegaconf import DictConfig
 
+from retouch_rl.atomic import atomic_path
 from retouch_rl.envs.gym_env import TactileHandEnv
 from retouch_rl.envs.visualize import pad_to_width, score_strip, tactile_heatmaps, views_row
 
@@ -37,13 +37,10 @@ def rollout_frames(env: TactileHandEnv, seed: int, max_steps: int, every: int):
 
 
 def write_video(frames, out: Path, fps: int) -> dict:
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.mp4")
     info: dict = {}
-    with imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1) as writer:
+    with atomic_path(out) as tmp, imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1) as writer:
         for frame, info in frames:
             writer.append_data(frame)
-    os.replace(tmp, out)  # atomic
     return info
 
 

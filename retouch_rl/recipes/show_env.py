@@ -7,7 +7,6 @@ force norms (12 x 10 grid each, fingertip row at the top).
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import matplotlib
@@ -17,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
+from retouch_rl.atomic import atomic_path
 from retouch_rl.envs.gym_env import TactileHandEnv  # noqa: E402
 from retouch_rl.layout import builtin_layout  # noqa: E402
 from retouch_rl.schema import FINGERS, VIEWS  # noqa: E402
@@ -56,11 +56,9 @@ def draw(images: dict, tactile: np.ndarray, title: str, out: Path) -> None:
         ax.set_yticks([0, rows - 1], ["tip", "base"])
     fig.colorbar(im, ax=fig.axes[-5:], fraction=0.02, label="taxel |f| (N)")
     fig.suptitle(title)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    with atomic_path(out) as tmp:
+        fig.savefig(tmp, dpi=90)
     plt.close(fig)
-    os.replace(tmp, out)  # atomic: a reader never sees a half-written PNG
 
 
 def main(cfg: DictConfig) -> None:

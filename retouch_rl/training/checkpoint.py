@@ -18,14 +18,14 @@ so a kill mid-write leaves the previous checkpoint intact.
 from __future__ import annotations
 
 import json
-import os
 import random
-import tempfile
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 import torch
+
+from retouch_rl.atomic import atomic_path
 
 CHECKPOINT_VERSION = 1
 
@@ -74,18 +74,8 @@ def restore_rng(state: Mapping, generators: Mapping[str, torch.Generator] | None
 def save_checkpoint(path: str | Path, payload: Mapping[str, Any]) -> Path:
     """Write ``payload`` (plus the format version) atomically to ``path``."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"version": CHECKPOINT_VERSION, **payload}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp:
+        torch.save({"version": CHECKPOINT_VERSION, **payload}, tmp)
     return path
 
 

@@ -14,6 +14,8 @@ from typing import Any, Mapping
 import torch
 from tqdm.auto import tqdm
 
+from retouch_rl.atomic import write_text_atomic
+
 BACKENDS = ("wandb", "csv")
 
 
@@ -86,9 +88,7 @@ class RunLogger:
                 continue
             for path in Path(log_dir, "scalars").rglob("*.csv"):
                 rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
-                tmp = path.with_suffix(".csv.tmp")
-                tmp.write_text("".join(r + "\n" for r in rows))
-                os.replace(tmp, path)
+                write_text_atomic(path, "".join(r + "\n" for r in rows))
 
     def close(self) -> None:
         for backend in self.backends:

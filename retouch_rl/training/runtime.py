@@ -5,15 +5,15 @@ without ``resume=true``, a resume without a checkpoint) fails in the first secon
 """
 from __future__ import annotations
 
-import os
 import random
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+
+from retouch_rl.atomic import write_text_atomic
 
 
 def resolve_run_dir(cfg: DictConfig, recipe: str) -> Path:
@@ -42,13 +42,7 @@ def check_run_dir(run_dir: Path, resume: bool) -> Path | None:
 
 def save_config(cfg: DictConfig, run_dir: Path) -> Path:
     """Store the resolved config with the run (``config.yaml``), atomically."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    path = run_dir / "config.yaml"
-    fd, tmp = tempfile.mkstemp(prefix=".config.", suffix=".yaml", dir=run_dir)
-    with os.fdopen(fd, "w") as f:
-        f.write(OmegaConf.to_yaml(cfg, resolve=True))
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
 
 def set_threads(num_threads: int | None) -> None:

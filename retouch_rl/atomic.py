@@ -1,0 +1,39 @@
+"""Atomic file writes: a reader sees the old file or the whole new one, never a half-written one.
+
+Every file retouch-rl writes (checkpoints, exports, metadata, tables, plots, videos) goes through
+``atomic_path``: the writer fills a temporary file in the same folder, which is fsynced and then
+renamed over the target with one ``os.replace``. On any error the temporary file is removed and
+the target is left as it was.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+
+@contextmanager
+def atomic_path(path: str | Path, prefix: str | None = None) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix, so writers that pick a format by file
+    extension still work); on a clean exit it replaces ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix or f".{path.stem}.", suffix=path.suffix or ".tmp")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        with open(tmp, "rb+") as f:  # the rename must not land before the data
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def write_text_atomic(path: str | Path, text: str, prefix: str | None = None) -> Path:
+    """Write ``text`` to ``path`` atomically and return ``path``."""
+    with atomic_path(path, prefix) as tmp:
+        tmp.write_text(text)
+    return Path(path)
