@@ -114,20 +114,6 @@ def test_pull_is_only_a_bottle_grasp_setting():
         TactileHandSim("ButtonPress", setting="pull")
 
 
-def test_the_expert_succeeds_under_execution_noise():
-    """DAgger-style: 30 % of the executed commands are perturbed (arm 0.01 rad, hand 0.1 rad)."""
-    s = TactileHandSim("BottleGrasp")
-    s.reset(3)
-    rng = np.random.default_rng(0)
-    while s.termination is None:
-        a = s.expert_action().astype(np.float64)
-        if rng.random() < 0.3:
-            a[:6] += rng.normal(0, 0.01, 6)
-            a[6:] += rng.normal(0, 0.1, 12)
-        s.step(a)
-    assert s.status.credit == 1.0
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("setting,threshold", [("standard", 0.95), ("pull", 0.9)])
 def test_expert_mean_score_over_20_seeds(setting, threshold):

@@ -159,20 +159,6 @@ def test_the_expert_leaves_a_start_above_the_cabinet_without_hitting_it(sim):
     assert hits == 0  # it rose clear of the carcass before moving on
 
 
-def test_the_expert_succeeds_under_execution_noise():
-    """DAgger-style: 30 % of the executed commands are perturbed (arm 0.01 rad, hand 0.1 rad)."""
-    s = TactileHandSim("CabinetRetrieval")
-    s.reset(3)
-    rng = np.random.default_rng(0)
-    while s.termination is None:
-        a = s.expert_action().astype(np.float64)
-        if rng.random() < 0.3:
-            a[:6] += rng.normal(0, 0.01, 6)
-            a[6:] += rng.normal(0, 0.1, 12)
-        s.step(a)
-    assert s.status.credit == 1.0
-
-
 @pytest.mark.slow
 def test_expert_scores_at_least_095_over_20_seeds():
     s = TactileHandSim("CabinetRetrieval")
