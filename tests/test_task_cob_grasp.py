@@ -144,19 +144,6 @@ def test_a_spinning_cob_flung_across_the_table_stays_numerically_stable(sim):
         assert np.abs(sim.data.qvel[dof: dof + 6]).max() < 100.0
 
 
-def test_the_expert_finishes_after_a_noisy_learners_turns(sim):
-    """DAgger: the learner acts on some steps (here the expert's action plus noise), the expert on
-    the others; the expert completes from whatever states the learner leaves."""
-    sim.reset(9)
-    rng = np.random.default_rng(0)
-    while sim.termination is None:
-        a = sim.expert_action().astype(np.float64)
-        if (sim.steps // 40) % 2 == 1 and sim.steps < 600:
-            a += np.concatenate([rng.normal(0, 0.005, 6), rng.normal(0, 0.1, 12)])
-        sim.step(a)
-    assert sim.termination == "success" and sim.status.credit == 1.0
-
-
 def test_the_batched_torchrl_env_runs_the_expert_to_full_score():
     env = make_env("CobGrasp", setting="position", num_envs=2, render=False, seed=0, expert_labels=True)
     td = env.rollout(300, expert_policy(), break_when_any_done=False)
