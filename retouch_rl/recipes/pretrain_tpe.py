@@ -71,9 +71,10 @@ def main(cfg: DictConfig) -> None:
         trainer.run()
         if ctx.is_main:
             finish(trainer, loss, heldout, dataset, run_dir)
+        D.barrier(ctx)  # ranks leave together (see D.shutdown)
     finally:
         logger.close()
-        D.shutdown(ctx)
+        D.shutdown(ctx, clean=False)
 
 
 def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, loss: TPEPretrainLoss, heldout: torch.Tensor,

@@ -82,9 +82,10 @@ def main(cfg: DictConfig) -> None:
         trainer.run()
         if ctx.is_main:
             finish(trainer, policy, run_dir)
+        D.barrier(ctx)  # ranks leave together (see D.shutdown)
     finally:
         logger.close()
-        D.shutdown(ctx)
+        D.shutdown(ctx, clean=False)
 
 
 def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPolicy, run_dir, logger: RunLogger,

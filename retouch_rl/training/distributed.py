@@ -113,6 +113,12 @@ def barrier(ctx: DistContext) -> None:
         dist.barrier()
 
 
-def shutdown(ctx: DistContext) -> None:
+def shutdown(ctx: DistContext, *, clean: bool = True) -> None:
+    """Destroy the process group. ``clean``: every rank got here normally, so they first wait for
+    each other; a rank destroying the group while another still uses it aborts gloo's threads
+    ("terminate called without an active exception"). On an error path pass ``clean=False``: a
+    barrier there could wait on a rank stuck in another collective."""
     if ctx.distributed and dist.is_initialized():
+        if clean:
+            dist.barrier()
         dist.destroy_process_group()
