@@ -4,8 +4,10 @@
 
 Prints three tables:
 1. frames/s of the multi-rate policy (tiny preset, fixed paper latency, 1 env, no rendering: the
-   views are blank primed frames) under ``Collector`` vs a hand-written loop making the same env and
-   policy calls, interleaved in the same run, and their ratio (target >= 0.9);
+   views are blank primed frames) under ``Collector`` (TorchRL's defaults, and its lean options)
+   vs hand-written loops making the same env and policy calls (one keeping nothing, one stacking
+   its batches as a collector delivers them), interleaved in the same run, and the ratios
+   (target >= 0.9);
 2. with ``--workers``: frames/s with 2 workers (``MultiSyncCollector``) vs 1 (``Collector``);
 3. the full model's sim-time cost per 16-step chunk under each schedule, with the paper's fixed
    latency and with the ``small`` preset's measured latency on this machine.
@@ -51,18 +53,32 @@ def make_unrendered_env(task: str, policy: MultiRatePolicy, image_size: int, see
     return TransformedEnv(env, blank_views(image_size)).append_transform(policy.make_tensordict_primer())
 
 
-def hand_loop(env, policy, steps: int) -> float:
-    td = env.reset()
+def hand_loop(env, policy, steps: int, keep: int = 0) -> float:
+    """The same env and policy calls as a collector; ``keep > 0`` also stacks every ``keep`` steps
+    into a batch, as a collector must deliver them."""
+    td, kept = env.reset(), []
     start = time.perf_counter()
     for _ in range(steps):
         td = policy(td)
-        _, td = env.step_and_maybe_reset(td)
+        step, td = env.step_and_maybe_reset(td)
+        if keep:
+            kept.append(step)
+            if len(kept) == keep:
+                torch.stack(kept)
+                kept = []
     return steps / (time.perf_counter() - start)
 
 
-def collector_run(env, policy, steps: int) -> float:
-    c = Collector(env, policy, frames_per_batch=steps // 4, total_frames=steps, device="cpu",
-                  auto_register_policy_transforms=False)
+# TorchRL's documented speed options for a consumer that copies each batch into its buffer
+# (``return_same_td``), needs no next-step copy of the observations (``compact_obs``) and no
+# trajectory ids (``track_traj_ids``): the multi-rate state makes a step 60 leaves, half of them
+# repeated under "next", and stacking and cloning them is most of the collector's own cost.
+LEAN = dict(return_same_td=True, compact_obs=True, track_traj_ids=False)
+
+
+def collector_run(env, policy, steps: int, frames_per_batch: int, **options) -> float:
+    c = Collector(env, policy, frames_per_batch=frames_per_batch, total_frames=steps,
+                  auto_register_policy_transforms=False, **options)
     start = time.perf_counter()
     for _ in c:
         pass
@@ -71,21 +87,28 @@ def collector_run(env, policy, steps: int) -> float:
     return fps
 
 
-def collector_vs_loop(task: str, steps: int, repeats: int) -> None:
+def collector_vs_loop(task: str, steps: int, repeats: int, frames_per_batch: int = 150) -> None:
     policy = make_policy("tiny")
     size = policy.policy.cfg.image_size
     env = make_unrendered_env(task, policy, size)
     hand_loop(env, policy, 50)  # warm-up
-    loops, colls = [], []
-    for _ in range(repeats):  # interleaved, so machine load hits both alike
-        loops.append(hand_loop(env, policy, steps))
-        colls.append(collector_run(env, policy, steps))
-    loop, coll = statistics.median(loops), statistics.median(colls)
-    print("\n| tiny, fixed latency, 1 env, no rendering | frames/s (median of %d) |" % repeats)
-    print("|---|---|")
-    print(f"| hand-written loop | {loop:.1f} |")
-    print(f"| Collector | {coll:.1f} |")
-    print(f"| ratio Collector / loop | {coll / loop:.3f} |")
+    runs = {
+        "hand-written loop, keeps nothing": lambda: hand_loop(env, policy, steps),
+        "hand-written loop, stacks its batches": lambda: hand_loop(env, policy, steps, keep=frames_per_batch),
+        "Collector, defaults": lambda: collector_run(env, policy, steps, frames_per_batch),
+        "Collector, lean options": lambda: collector_run(env, policy, steps, frames_per_batch, **LEAN),
+    }
+    fps = {name: [] for name in runs}
+    for _ in range(repeats):  # interleaved, so machine load hits all alike
+        for name, run in runs.items():
+            fps[name].append(run())
+    med = {name: statistics.median(v) for name, v in fps.items()}
+    bare, kept = med["hand-written loop, keeps nothing"], med["hand-written loop, stacks its batches"]
+    print(f"\n| tiny, fixed latency, 1 env, no rendering, {frames_per_batch} frames/batch | frames/s (median of {repeats}) "
+          "| / bare loop | / stacking loop |")
+    print("|---|---|---|---|")
+    for name, v in med.items():
+        print(f"| {name} | {v:.1f} | {v / bare:.3f} | {v / kept:.3f} |")
 
 
 def worker_fps(kind: str, workers: int, task: str, frames: int) -> float:
@@ -163,8 +186,8 @@ def schedule_costs(task: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="ButtonPress")
-    parser.add_argument("--steps", type=int, default=600)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=1200)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--workers", action="store_true", help="also time 2 workers vs 1 (see docs/execution.md)")
     parser.add_argument("--skip-loop", action="store_true")
     parser.add_argument("--only-workers", choices=("single", "multi_sync"), help=argparse.SUPPRESS)

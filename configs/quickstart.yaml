@@ -2,20 +2,22 @@
 # Example: retouch-rl quickstart            (the built-in default, sized for <= 15 min on 2 CPU cores)
 #          retouch-rl quickstart preset=tiny optim_preset=tiny image_size=32 train_steps=50 rollouts=2   (a smoke run)
 task: ButtonPress     # one task of retouch_rl.envs.TASKS
-episodes: 12          # expert demonstrations collected
-image_size: 96        # rendered views (the small policy's input size)
-collect_workers: 1    # env processes while collecting
+episodes: 60          # expert demonstrations collected (about 95 steps each)
+image_size: 64        # rendered views, and the policy's input size (the small preset's 96 costs 2.3x per step)
+collect_workers: 2    # env processes while collecting
 preset: small         # policy size preset (configs/model/<preset>.yaml)
-optim_preset: small   # configs/optim/<name>.yaml
+optim_preset: quickstart  # configs/optim/<name>.yaml
+augment: false        # SPEC 6 augmentation; off for this short run: a random crop or rotation of the
+                      # front view moves the button by about its own radius, and 1.4k steps cannot average that out
 tpe_steps: 150        # stage-1 updates
-train_steps: 400      # stage-2 updates
+train_steps: 1400     # stage-2 updates
 batch_size: 8
 freeze_tpe_steps: 50
 rollouts: 10          # per schedule; rollout i is seeded seed + i
-max_steps: 300        # cap per rollout (6 s of sim time; the expert presses the button in about 2 s)
+max_steps: 1500       # cap per rollout: 30 s of sim time, half the task's 60 s timeout (the expert needs about 2 s)
 latency: paper        # fixed sim-time latency preset (paper | zero)
 videos: 1             # mp4s per schedule
-num_threads: 1        # torch threads (1 is fastest on a shared 2-core CPU)
+num_threads: 2        # torch threads for the training stages (each evaluation process uses 1)
 progress: true
 seed: 0
 out_dir: null         # null: Hydra's run folder

@@ -1,5 +1,8 @@
 """Evaluation by the rubric and the offline refinement diagnostic, on real files at a tiny size."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -153,15 +156,16 @@ def test_evaluate_a_checkpoint_under_two_schedules_repeats_by_seed(tmp_path):
     assert means["c"]["label"] == "full-nonblocking"
 
 
-@pytest.mark.slow
-def test_quickstart_runs_every_stage_at_tiny_size(tmp_path):
-    from retouch_rl.recipes import quickstart
-
-    cfg = quickstart.compose("quickstart", [
-        "preset=tiny", "optim_preset=tiny", "episodes=3", "image_size=32", "tpe_steps=10", "train_steps=10",
-        "freeze_tpe_steps=5", "rollouts=2", "max_steps=60", f"out_dir={tmp_path}", "progress=false",
-    ])
-    quickstart.main(cfg)
+def test_quickstart_cli_runs_every_stage_at_tiny_size_and_exits(tmp_path):
+    """The console script end to end, in its own process: it must also exit (a 2-worker
+    collection once left TorchRL's weight-sync queue to hang the interpreter's exit)."""
+    script = Path(sys.executable).with_name("retouch-rl")
+    args = ["preset=tiny", "optim_preset=tiny", "episodes=3", "image_size=32", "tpe_steps=10", "train_steps=10",
+            "freeze_tpe_steps=5", "rollouts=2", "max_steps=60", "collect_workers=2", f"out_dir={tmp_path}",
+            "progress=false"]
+    run = subprocess.run([str(script), "quickstart", *args], capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr[-2000:]
     text = (tmp_path / "quickstart_scores.md").read_text()
     assert "| tiny-blocking | standard |" in text and "| tiny-no_intra_chunk | standard |" in text
+    assert "mean score, blocking, 2 rollouts, seed 0:" in run.stdout
     assert (tmp_path / "train" / "policy.safetensors" / "model.safetensors").is_file()

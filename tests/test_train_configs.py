@@ -22,7 +22,7 @@ TINY = ["model=tiny", "optim=tiny", "device=cpu", "num_threads=1", "steps=2", "b
 
 
 @pytest.mark.parametrize("model", ["tiny", "small", "paper"])
-@pytest.mark.parametrize("optim", ["tiny", "small", "paper"])
+@pytest.mark.parametrize("optim", ["tiny", "small", "quickstart", "paper"])
 def test_every_group_option_composes_from_another_working_directory(tmp_path, monkeypatch, model, optim):
     monkeypatch.chdir(tmp_path)  # nothing may depend on the checkout being the cwd
     with initialize_config_module("retouch_rl.configs", version_base="1.3"):

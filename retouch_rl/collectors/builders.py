@@ -115,6 +115,19 @@ class WorkerCrash(RuntimeError):
     """A collector worker died or raised; the message names the worker and its env seed."""
 
 
+def shutdown_collector(collector: Any) -> None:
+    """``collector.shutdown()``, then the shutdown of its weight-sync schemes.
+
+    TorchRL 0.14.1's multi-process collectors leave their shared-memory weight-sync scheme open.
+    Its ``__del__`` then puts on an ``mp.Queue`` while the interpreter exits, that starts a feeder
+    thread during finalization, and the process never ends (seen after the quickstart's 2-worker
+    collection). Shut down here, the scheme's queues close while the interpreter is alive.
+    """
+    collector.shutdown()
+    for scheme in (getattr(collector, "_weight_sync_schemes", None) or {}).values():
+        scheme.shutdown()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -165,7 +178,7 @@ class WorkerCollector:
         self._guard(self.collector.update_policy_weights_)
 
     def shutdown(self) -> None:
-        self.collector.shutdown()
+        shutdown_collector(self.collector)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.collector, name)

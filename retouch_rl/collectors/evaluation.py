@@ -72,15 +72,16 @@ def run_rollouts(
     keep: int = 0,
     before_rollout: Callable[[int], None] | None = None,
     desc: str | None = None,
+    bar_position: int = 0,
 ) -> tuple[list[float], list[TensorDictBase]]:
     """Run ``rollouts`` seeded episodes (seed + i); return their scores and the first ``keep`` rollouts.
 
-    ``desc`` shows a progress bar with that label.
+    ``desc`` shows a progress bar with that label, on line ``bar_position`` (for concurrent bars).
     """
     from tqdm import tqdm
 
     scores, kept = [], []
-    for i in tqdm(range(rollouts), desc=desc, disable=desc is None, unit="rollout"):
+    for i in tqdm(range(rollouts), desc=desc, disable=desc is None, unit="rollout", position=bar_position):
         env.set_seed(seed + i)
         if before_rollout is not None:
             before_rollout(seed + i)
@@ -152,6 +153,7 @@ def evaluate(
     expert: bool = False,
     needs_images: bool = True,
     progress: Callable[[str], None] | None = None,
+    bar_position: int = 0,
 ) -> ScoreTable:
     """Roll ``make_policy()`` out on every (setting, task) of ``plan``; save the table and videos.
 
@@ -180,7 +182,8 @@ def evaluate(
             steps = plan.max_steps or max_rollout_steps(task, dt)
             scores, kept = run_rollouts(env, policy, rollouts=plan.rollouts, seed=plan.seed, max_steps=steps,
                                         keep=plan.videos if render else 0, before_rollout=reset_rng,
-                                        desc=f"{label} {task}/{setting}" if progress is not None else None)
+                                        desc=f"{label} {task}/{setting}" if progress is not None else None,
+                                        bar_position=bar_position)
             env.close()
             table.add(setting, task, scores)
             for i, td in enumerate(kept):

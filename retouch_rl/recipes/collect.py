@@ -23,6 +23,7 @@ import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
 
+from retouch_rl.collectors.builders import shutdown_collector
 from retouch_rl.data import EpisodeWriter, finalize_dataset
 from retouch_rl.data import format as fmt
 from retouch_rl.layout import builtin_layout
@@ -160,7 +161,7 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                     "Raise max_attempts_factor or fix the expert; rerunning resumes"
                 )
     finally:
-        collector.shutdown()
+        shutdown_collector(collector)
     return {**st, "steps_per_s": steps / max(time.time() - t0, 1e-9)}  # the rate is not collection state
 
 

@@ -5,9 +5,10 @@ progress bar:
 
 1. ``collect``: scripted-expert demonstrations of ``task`` (``episodes`` successes);
 2. ``pretrain-tpe``: stage 1 of the Tactile-Patch Encoder on them;
-3. ``train``: the ``small`` policy from that encoder;
+3. ``train``: the ``small`` policy from that encoder, at the quickstart's image size;
 4. evaluation by the rubric over ``rollouts`` seeded rollouts, with the ``blocking`` schedule and
-   with ``no_intra_chunk`` for contrast (fixed paper latency, so the numbers repeat by seed);
+   with ``no_intra_chunk`` for contrast, one process each (fixed paper latency, so the numbers
+   repeat by seed);
 5. the paper-style table of both, saved as ``quickstart_scores.md``.
 
 Every size is in ``configs/quickstart.yaml``. The stages are the repository's own recipes, found by
@@ -16,15 +17,20 @@ name as the CLI finds them and run with their own configs composed with the over
 from __future__ import annotations
 
 import importlib
+import multiprocessing
 import time
+from concurrent.futures import ProcessPoolExecutor
+from functools import partial
 from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
-from retouch_rl.collectors.evaluation import EvalPlan, evaluate
+from retouch_rl.atomic import write_text_atomic
+from retouch_rl.collectors.evaluation import EvalPlan, ScoreTable, evaluate
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
+from retouch_rl.training.runtime import save_config
 
 CONFIG_MODULE = "retouch_rl.configs"
 
@@ -53,18 +59,44 @@ def run_stage(recipe: str, overrides: list[str]) -> float:
 def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
     """The command line of each training stage."""
     demos, tpe, train = out / "demos", out / "pretrain_tpe", out / "train"
-    common = [f"seed={cfg.seed}", "logger=none", f"progress={str(cfg.progress).lower()}", "device=cpu"]
+    common = [f"seed={cfg.seed}", "logger=none", f"progress={str(cfg.progress).lower()}", "device=cpu",
+              f"model={cfg.preset}", f"model.image_size={cfg.image_size}", f"num_threads={cfg.num_threads}"]
     return {
         "collect": [f"task={cfg.task}", f"episodes={cfg.episodes}", f"out={demos}", f"image_size={cfg.image_size}",
                     f"num_workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"],
-        "pretrain_tpe": [f"data.dir={demos}", f"model={cfg.preset}", f"steps={cfg.tpe_steps}", f"out_dir={tpe}",
-                         f"ckpt_every={cfg.tpe_steps}", f"eval_every={cfg.tpe_steps}", "log_every=10",
-                         "num_threads=1", *common],
-        "train": [f"data.dir={demos}", f"model={cfg.preset}", f"steps={cfg.train_steps}", f"out_dir={train}",
+        "pretrain_tpe": [f"data.dir={demos}", f"steps={cfg.tpe_steps}", f"out_dir={tpe}",
+                         f"ckpt_every={cfg.tpe_steps}", f"eval_every={cfg.tpe_steps}", "log_every=10", *common],
+        "train": [f"data.dir={demos}", f"steps={cfg.train_steps}", f"out_dir={train}",
                   f"batch_size={cfg.batch_size}", f"tpe_init={tpe / 'encoder.safetensors'}",
                   f"freeze_tpe_steps={cfg.freeze_tpe_steps}", f"ckpt_every={cfg.train_steps}",
-                  f"eval_every={cfg.train_steps}", "log_every=10", f"optim={cfg.optim_preset}", *common],
+                  f"eval_every={cfg.train_steps}", "log_every=10", f"optim={cfg.optim_preset}",
+                  f"data.augment.enabled={str(cfg.augment).lower()}", *common],
     }
+
+
+def evaluate_schedule(checkpoint: str, schedule: str, plan: EvalPlan, latency: str, seed: int, label: str,
+                      bar: int) -> ScoreTable:
+    """Score the trained policy under ``schedule`` (runs in its own process, one torch thread)."""
+    import torch
+
+    torch.set_num_threads(1)
+    model = load_policy(checkpoint)
+    make = partial(MultiRatePolicy, model, schedule, latency=LatencyConfig.preset(latency), seed=seed)
+    return evaluate(make, plan, label=label, progress=print, bar_position=bar)
+
+
+def evaluate_schedules(cfg: DictConfig, out: Path) -> list[ScoreTable]:
+    """Both schedules at once, one process each: a rollout is single-threaded, and there are 2 cores."""
+    schedules = ("blocking", "no_intra_chunk")
+    print(f"\n== evaluate schedule={','.join(schedules)} rollouts={cfg.rollouts} max_steps={cfg.max_steps}", flush=True)
+    with ProcessPoolExecutor(len(schedules), mp_context=multiprocessing.get_context("spawn")) as pool:
+        jobs = [pool.submit(evaluate_schedule, str(out / "train" / "policy.safetensors"), schedule,
+                            EvalPlan(plan={"standard": [str(cfg.task)]}, rollouts=int(cfg.rollouts), seed=int(cfg.seed),
+                                     image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
+                                     out_dir=out / "eval" / schedule),
+                            str(cfg.latency), int(cfg.seed), f"{cfg.preset}-{schedule}", i)
+                for i, schedule in enumerate(schedules)]
+        return [job.result() for job in jobs]
 
 
 def main(cfg: DictConfig) -> None:
@@ -76,25 +108,14 @@ def main(cfg: DictConfig) -> None:
     times = {}
     for recipe, overrides in stage_overrides(cfg, out).items():
         times[recipe] = run_stage(recipe, overrides)
-    model = load_policy(out / "train" / "policy.safetensors")
-    latency = LatencyConfig.preset(str(cfg.latency))
-    tables = []
-    for schedule in ("blocking", "no_intra_chunk"):
-        start = time.monotonic()
-        print(f"\n== evaluate schedule={schedule} rollouts={cfg.rollouts}", flush=True)
-        plan = EvalPlan(plan={"standard": [str(cfg.task)]}, rollouts=int(cfg.rollouts), seed=int(cfg.seed),
-                        image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
-                        out_dir=out / "eval" / schedule)
-        tables.append(evaluate(
-            lambda: MultiRatePolicy(model, schedule, latency=latency, seed=int(cfg.seed)), plan,
-            label=f"{cfg.preset}-{schedule}", progress=print,
-        ))
-        times[f"evaluate {schedule}"] = time.monotonic() - start
+    start = time.monotonic()
+    tables = evaluate_schedules(cfg, out)
+    times["evaluate"] = time.monotonic() - start
     lines = tables[0].markdown().splitlines() + tables[1].markdown().splitlines()[2:]
     text = "\n".join(lines)
-    (out / "quickstart_scores.md").write_text(text + "\n")
+    write_text_atomic(out / "quickstart_scores.md", text + "\n")
     print("\n" + text)
     print("\nstage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in times.items()))
     blocking = tables[0].macro("standard")
     print(f"mean score, blocking, {cfg.rollouts} rollouts, seed {cfg.seed}: {blocking:.3f}")
-    OmegaConf.save(cfg, out / "quickstart_config.yaml")
+    save_config(cfg, out)
