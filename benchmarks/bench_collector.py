@@ -1,6 +1,6 @@
 """Collector speed and the sim-time cost of each execution schedule (issue 7, Speed).
 
-    python benchmarks/bench_collector.py [--steps 600] [--task ButtonPress] [--workers]
+    python benchmarks/bench_collector.py [--steps 1200] [--task ButtonPress] [--workers]
 
 Prints three tables:
 1. frames/s of the multi-rate policy (tiny preset, fixed paper latency, 1 env, no rendering: the
