@@ -85,17 +85,22 @@ def evaluate_schedule(checkpoint: str, schedule: str, plan: EvalPlan, latency: s
     return evaluate(make, plan, label=label, progress=print, bar_position=bar)
 
 
+def eval_plan(cfg: DictConfig, out: Path, schedule: str) -> EvalPlan:
+    """The quickstart's rollouts of ``cfg.task`` under ``schedule``, saved in ``out/eval/<schedule>``."""
+    return EvalPlan(plan={"standard": [str(cfg.task)]}, rollouts=int(cfg.rollouts), seed=int(cfg.seed),
+                    image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
+                    out_dir=out / "eval" / schedule)
+
+
 def evaluate_schedules(cfg: DictConfig, out: Path) -> list[ScoreTable]:
     """Both schedules at once, one process each: a rollout is single-threaded, and there are 2 cores."""
     schedules = ("blocking", "no_intra_chunk")
+    checkpoint = str(out / "train" / "policy.safetensors")
     print(f"\n== evaluate schedule={','.join(schedules)} rollouts={cfg.rollouts} max_steps={cfg.max_steps}", flush=True)
     with ProcessPoolExecutor(len(schedules), mp_context=multiprocessing.get_context("spawn")) as pool:
-        jobs = [pool.submit(evaluate_schedule, str(out / "train" / "policy.safetensors"), schedule,
-                            EvalPlan(plan={"standard": [str(cfg.task)]}, rollouts=int(cfg.rollouts), seed=int(cfg.seed),
-                                     image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
-                                     out_dir=out / "eval" / schedule),
-                            str(cfg.latency), int(cfg.seed), f"{cfg.preset}-{schedule}", i)
-                for i, schedule in enumerate(schedules)]
+        jobs = [pool.submit(evaluate_schedule, checkpoint, schedule, eval_plan(cfg, out, schedule), str(cfg.latency),
+                            int(cfg.seed), f"{cfg.preset}-{schedule}", bar)
+                for bar, schedule in enumerate(schedules)]
         return [job.result() for job in jobs]
 
 
