@@ -28,7 +28,7 @@ def test_task_list_and_settings_follow_the_contract():
 def test_unknown_task_or_setting_lists_the_valid_ones():
     with pytest.raises(ValueError, match="valid tasks: .*ButtonPress"):
         TactileHandSim("Juggling")
-    with pytest.raises(ValueError, match=r"valid settings: \['standard'\]"):
+    with pytest.raises(ValueError, match=r"valid settings: \['standard', 'dead_finger'"):
         TactileHandSim("ButtonPress", setting="pull")
     with pytest.raises(ValueError, match="valid SimConfig fields"):
         envs.make_env("ButtonPress", render=False, bogus=1)

@@ -48,7 +48,7 @@ class PadProbe(Task):
     def evaluate(self, sim):
         return self.award(0.0)
 
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         return HOME
 
 

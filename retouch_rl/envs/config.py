@@ -7,7 +7,9 @@ geoms, and a few no-slip iterations.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+
+from retouch_rl.envs.sensor import SensorConfig
 
 
 @dataclass(frozen=True)
@@ -23,6 +25,9 @@ class SimConfig:
         friction: ``(slide, torsion, roll)`` friction of pads and objects.
         tactile_sigma: width (m) of the Gaussian that spreads a contact over its pad's taxels
             when one pad carries several contacts.
+        slip_speed: local sliding speed (m/s, the tactile sensor's slip channels) above which a
+            taxel counts as slipping from the start of the stick/slip solve.
+        sensor: the tactile sensor model (noise, offset, drift, saturation, latency, dead taxels).
         max_contact_force: protective stop above this contact force on the robot, N.
         joint_limit_margin: protective stop when a joint passes its range by this much, rad.
         max_joint_speed: instability stop above this joint speed, rad/s.
@@ -38,6 +43,8 @@ class SimConfig:
     contact_solref: tuple[float, float] = (0.004, 1.0)
     friction: tuple[float, float, float] = (1.0, 0.01, 0.0001)
     tactile_sigma: float = 0.003
+    slip_speed: float = 0.005
+    sensor: SensorConfig = field(default_factory=SensorConfig)
     max_contact_force: float = 400.0
     joint_limit_margin: float = 0.2
     max_joint_speed: float = 60.0
@@ -56,6 +63,9 @@ class SimConfig:
             )
         if self.image_size < 16:
             raise ValueError(f"SimConfig.image_size: expected >= 16 pixels, got {self.image_size}")
+        if not isinstance(self.sensor, SensorConfig):
+            raise ValueError(f"SimConfig.sensor: expected a SensorConfig, got {type(self.sensor).__name__}")
+        self.sensor.validate()
         return self
 
     def with_(self, **kw) -> "SimConfig":

@@ -5,8 +5,13 @@ Observation (a Dict): ``tactile`` (5, 120, 3) N, ``tactile_window`` (10, 5, 120,
 (H, W, 3) uint8 when ``render=True``. Action: (18,) absolute joint targets, clipped to the joint
 ranges. Reward: the rubric credit gained this step, so an episode's return is its score.
 ``info``: ``score`` (credit so far), ``success``, ``rubric`` items, ``termination`` (None while
-running; at the end "success", "timeout", "unstable", "protective_stop" or "workspace") and, at
-the end, ``final_score``.
+running; at the end "success", "failure", "timeout", "unstable", "protective_stop" or
+"workspace") and, at the end, ``final_score`` and ``reason`` (why it ended, in words).
+
+Settings are data: ``setting_params={...}`` at construction, or per episode
+``reset(options={"setting_params": {...}})``; ``hidden_seed`` in the options draws the task's
+hidden properties from their own seed. After an ``unstable`` end the observation is the last
+finite state.
 """
 from __future__ import annotations
 
@@ -35,9 +40,10 @@ class TactileHandEnv(gym.Env):
         image_size: int = 96,
         cfg: SimConfig | None = None,
         render_mode: str | None = None,
+        setting_params: dict | None = None,
     ):
         cfg = (cfg or SimConfig()).with_(image_size=image_size)
-        self.sim = TactileHandSim(task, setting, cfg)
+        self.sim = TactileHandSim(task, setting, cfg, setting_params)
         self.task_name = self.sim.task.name
         self.render_images = bool(render)
         self.render_mode = render_mode
@@ -65,7 +71,7 @@ class TactileHandEnv(gym.Env):
         super().reset(seed=seed)
         if seed is None:  # continue the env's own seeded stream
             seed = int(self.np_random.integers(2**31 - 1))
-        self.sim.reset(seed)
+        self.sim.reset(seed, options)
         return self._obs(), self._info()
 
     def step(self, action):
@@ -91,8 +97,8 @@ class TactileHandEnv(gym.Env):
             self._renderer = MultiViewRenderer(self.sim.model, self.sim.cfg.image_size)
         return self._renderer.render(self.sim.data)
 
-    def expert_action(self) -> np.ndarray:
-        return self.sim.expert_action()
+    def expert_action(self, blind: float | None = None) -> np.ndarray:
+        return self.sim.expert_action(blind)
 
     def _obs(self) -> dict:
         obs = {
@@ -112,4 +118,5 @@ class TactileHandEnv(gym.Env):
                 "termination": self.sim.termination}
         if self.sim.termination is not None:
             info["final_score"] = float(s.credit)
+            info["reason"] = self.sim.reason
         return info

@@ -1,14 +1,22 @@
 """``TactileHandSim``: one task's MuJoCo simulation at control rate, without rendering or torch.
 
-It owns the model, the data, the taxel-force reader and the task, and implements the rules every
-task shares: action validation, 10 physics steps per 50 Hz control step with the tactile sensors
-evaluated on the last one only, protective stops (joint-limit or force breach, instability),
-leaving the workspace, and the timeout. The gymnasium and TorchRL envs wrap it.
+It owns the model, the data, the taxel-force reader, the sensor model and the task, and
+implements the rules every task shares: action validation, 10 physics steps per 50 Hz control step
+with the tactile sensors evaluated on the last one only, protective stops (joint-limit or force
+breach, instability), the task's own failures, leaving the workspace, and the timeout. The
+gymnasium and TorchRL envs wrap it.
+
+Touch for experts: ``pad_forces()`` and ``contact_force()`` read the true contact forces (the
+experts are privileged labellers); the policy sees ``tactile``, the sensor model's report. Under
+``blindfold()`` (the touch audit's force-blind expert) both accessors, and the task's hidden
+properties, raise ``BlindfoldError``.
 """
 from __future__ import annotations
 
 import logging
 from collections import deque
+from collections.abc import Mapping
+from contextlib import contextmanager
 
 import mujoco
 import numpy as np
@@ -17,8 +25,9 @@ from retouch_rl.envs.config import SimConfig
 from retouch_rl.envs.ik import ArmIK
 from retouch_rl.envs.robot import HOME, JOINT_RANGES, JOINTS, RobotNames
 from retouch_rl.envs.scene import build_model
+from retouch_rl.envs.sensor import SENSOR_FAULTS, TactileSensor
 from retouch_rl.envs.tactile import TaxelForceReader
-from retouch_rl.envs.task import Task, TaskStatus, make_task
+from retouch_rl.envs.task import BlindfoldError, Task, TaskStatus, make_task
 from retouch_rl.schema import HISTORY, STATE_DIM, TACTILE_FRAME
 
 log = logging.getLogger(__name__)
@@ -40,14 +49,22 @@ _BAD_WARNINGS = (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQ
 class TactileHandSim:
     """The simulation of one task.
 
-    After ``reset``/``step``: ``tactile`` (5, 120, 3), ``tactile_window`` (10, 5, 120, 3),
-    ``proprio`` (18,), ``status`` (the task's rubric), ``termination`` (None, "success",
-    "unstable", "protective_stop", "workspace" or "timeout").
+    After ``reset``/``step``: ``tactile`` (5, 120, 3) as the sensor reports it,
+    ``true_tactile`` (5, 120, 3) the contact mechanics' taxel forces, ``tactile_window``
+    (10, 5, 120, 3), ``proprio`` (18,), ``status`` (the task's rubric), ``termination`` (None,
+    "success", "failure", "unstable", "protective_stop", "workspace" or "timeout") and
+    ``reason`` (a sentence saying why the episode ended, or None).
     """
 
-    def __init__(self, task: str | Task, setting: str = "standard", cfg: SimConfig | None = None):
+    def __init__(self, task: str | Task, setting: str = "standard", cfg: SimConfig | None = None,
+                 setting_params: Mapping | None = None):
         self.cfg = (cfg or SimConfig()).validate()
-        self.task = make_task(task, setting) if isinstance(task, str) else task
+        if isinstance(task, str):
+            self.task = make_task(task, setting, setting_params)
+        else:
+            self.task = task
+            self.task.configure(setting_params if setting_params is not None else dict(task.p))
+        self.setting_params = dict(self.task.p)  # an episode's options override these for that episode
         self.model = build_model(self.task, self.cfg)
         self.data = mujoco.MjData(self.model)
         self.names = RobotNames()
@@ -56,7 +73,8 @@ class TactileHandSim:
         self.qpos_adr = m.jnt_qposadr[jids].copy()
         self.dof_adr = m.jnt_dofadr[jids].copy()
         self.low, self.high = JOINT_RANGES[:, 0].copy(), JOINT_RANGES[:, 1].copy()
-        self.reader = TaxelForceReader(m, self.cfg.tactile_sigma)
+        self.reader = TaxelForceReader(m, self.cfg.tactile_sigma, self.cfg.slip_speed)
+        self.sensor = TactileSensor(self.cfg.sensor, TACTILE_FRAME)
         self.ik = ArmIK(m, self.qpos_adr, self.dof_adr, m.body(self.names.hand_body).id)
         self.palm_site = self.site_id(self.names.palm_site)
         self.grasp_site = self.site_id(self.names.grasp_site)
@@ -65,10 +83,15 @@ class TactileHandSim:
         self.max_steps = int(round(self.task.timeout_s / self.cfg.control_dt))
         self.task.bind(self)
         self.tactile = np.zeros(TACTILE_FRAME, np.float32)
+        self.true_tactile = np.zeros(TACTILE_FRAME, np.float32)
         self._history: deque[np.ndarray] = deque(maxlen=HISTORY)
         self.steps = 0
         self.termination: str | None = None
+        self.reason: str | None = None
         self.status = TaskStatus()
+        self._blind = False
+        self._state_spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+        self._state = np.zeros(mujoco.mj_stateSize(m, self._state_spec))
 
     # ---- lookups -------------------------------------------------------------------------------
     def site_id(self, name: str) -> int:
@@ -113,8 +136,21 @@ class TactileHandSim:
         return self.data.qvel[self.dof_adr]
 
     # ---- episode -------------------------------------------------------------------------------
-    def reset(self, seed: int | None = None) -> None:
-        rng = np.random.default_rng(seed)
+    def reset(self, seed: int | None = None, options: Mapping | None = None) -> None:
+        """Start an episode. ``options``: ``setting_params`` (this episode's setting parameters,
+        see ``Task.params``) and ``hidden_seed`` (draw the hidden properties from their own seed:
+        the touch audit's vision probe compares episodes that differ only there)."""
+        options = dict(options or {})
+        unknown = sorted(set(options) - {"setting_params", "hidden_seed"})
+        if unknown:
+            raise ValueError(f"reset: unknown options {unknown}; valid: ['hidden_seed', 'setting_params']")
+        self.task.configure({**self.setting_params, **(options.get("setting_params") or {})})
+        seq = np.random.SeedSequence(seed)
+        visible, hidden, noise = seq.spawn(3)
+        if options.get("hidden_seed") is not None:
+            hidden = np.random.SeedSequence([int(options["hidden_seed"]), 1])
+        rng = np.random.default_rng(visible if seed is not None else None)
+        self.task.hidden_rng = np.random.default_rng(hidden if seed is not None or "hidden_seed" in options else None)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[self.qpos_adr] = HOME
@@ -123,9 +159,13 @@ class TactileHandSim:
         mujoco.mj_forward(m, d)
         self.steps = 0
         self.termination = None
+        self.reason = None
         self._settle()
         self.status = self.task.evaluate(self)
-        self.tactile = self._read_tactile()
+        self.true_tactile = self.reader.read(d)
+        fault = self.task.setting if self.task.setting in SENSOR_FAULTS else None
+        self.tactile = self.sensor.reset(np.random.default_rng(noise if seed is not None else None),
+                                         self.true_tactile, fault, self.task.p)
         self._history.clear()
         self._history.extend([self.tactile] * HISTORY)
 
@@ -150,44 +190,65 @@ class TactileHandSim:
         if self.termination is not None:
             raise ValueError(f"step: the episode has ended ({self.termination}); call reset() first")
         self.data.ctrl[:STATE_DIM] = self.check_action(action)
-        self.task.before_step(self)
         m, d = self.model, self.data
-        warn0 = sum(d.warning[w].number for w in _BAD_WARNINGS)
+        mujoco.mj_getState(m, d, self._state, self._state_spec)  # the last finite state
+        self.task.before_step(self)
+        warn0 = [d.warning[w].number for w in _BAD_WARNINGS]
         m.opt.disableflags |= _SENSOR_OFF
         for k in range(self.cfg.substeps):
             if k == self.cfg.substeps - 1:
                 m.opt.disableflags &= ~_SENSOR_OFF  # the tactile signal is sampled at control rate
             mujoco.mj_step(m, d)
         self.steps += 1
-        if sum(d.warning[w].number for w in _BAD_WARNINGS) > warn0 or not np.isfinite(d.qpos).all():
-            self.termination = "unstable"
+        unstable = self._instability(warn0)
+        if unstable:
+            self._end_unstable(unstable)
             return
-        self.tactile = self._read_tactile()
+        self.true_tactile = self.reader.read(d)
+        self.tactile = self.sensor(self.true_tactile, self.time, self.cfg.control_dt)
         self._history.append(self.tactile)
         self.status = self.task.evaluate(self)
-        self.termination = self._check_stop()
+        self.termination, self.reason = self._check_stop()
 
-    def _read_tactile(self) -> np.ndarray:
-        return self.reader.read(self.data)
-
-    def _check_stop(self) -> str | None:
-        if self.status.success:
-            return "success"
+    def _instability(self, warn0: list[int]) -> str | None:
+        """Why the last step diverged, or None."""
         d = self.data
-        if np.abs(self.qvel).max() > self.cfg.max_joint_speed:
-            return "unstable"
+        warned = [mujoco.mjtWarning(w).name for w, n in zip(_BAD_WARNINGS, warn0) if d.warning[w].number > n]
+        if warned:
+            return f"MuJoCo warned {', '.join(warned)}"
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            return "the simulation state became non-finite"
+        speed = float(np.abs(self.qvel).max())
+        if speed > self.cfg.max_joint_speed:
+            return f"a joint moved at {speed:.0f} rad/s (limit {self.cfg.max_joint_speed:g})"
+        return None
+
+    def _end_unstable(self, why: str) -> None:
+        """End as unstable, back at the state before the diverging step: observations stay finite."""
+        mujoco.mj_setState(self.model, self.data, self._state, self._state_spec)
+        mujoco.mj_forward(self.model, self.data)
+        self.termination, self.reason = "unstable", why
+
+    def _check_stop(self) -> tuple[str | None, str | None]:
+        if self.status.success:
+            return "success", None
+        if self.status.failure:
+            return "failure", self.status.failure
+        d = self.data
         q = d.qpos[self.qpos_adr]
         margin = self.cfg.joint_limit_margin
-        if (q < self.low - margin).any() or (q > self.high + margin).any():
-            return "protective_stop"
-        if self.max_contact_force() > self.cfg.max_contact_force:
-            return "protective_stop"
+        out = np.flatnonzero((q < self.low - margin) | (q > self.high + margin))
+        if len(out):
+            return "protective_stop", f"joint {JOINTS[out[0]]} passed its range by more than {margin:g} rad"
+        force = self.max_contact_force()
+        if force > self.cfg.max_contact_force:
+            return "protective_stop", f"a contact force of {force:.0f} N on the robot (limit {self.cfg.max_contact_force:g} N)"
         palm = d.site_xpos[self.palm_site]
         if (palm < self.cfg.workspace_low).any() or (palm > self.cfg.workspace_high).any():
-            return "workspace"
+            return "workspace", f"the palm left the workspace at {np.round(palm, 3).tolist()}"
         if self.steps >= self.max_steps:
-            return "timeout"
-        return None
+            return "timeout", f"the task's {self.task.timeout_s:g} s ran out"
+        return None, None
 
     def max_contact_force(self) -> float:
         """Largest normal force (N) among contacts that touch the robot."""
@@ -202,9 +263,44 @@ class TactileHandSim:
         return float(d.efc_force[adr[ok]].max()) if ok.any() else 0.0
 
     # ---- helpers for tasks and experts ---------------------------------------------------------
-    def expert_action(self) -> np.ndarray:
-        """The task expert's ``(18,)`` command at the current state, clipped to the joint ranges."""
-        return np.clip(np.asarray(self.task.expert(self), dtype=np.float64), self.low, self.high).astype(np.float32)
+    def expert_action(self, blind: float | None = None) -> np.ndarray:
+        """The task expert's ``(18,)`` command at the current state, clipped to the joint ranges.
+        ``blind``: the force-blind expert with its swept parameter at this value, blindfolded."""
+        if blind is None:
+            a = self.task.expert(self)
+        else:
+            with self.blindfold():
+                a = self.task.expert(self, blind=float(blind))
+        return np.clip(np.asarray(a, dtype=np.float64), self.low, self.high).astype(np.float32)
+
+    @contextmanager
+    def blindfold(self):
+        """Within: touch, contact forces and the task's hidden properties raise ``BlindfoldError``."""
+        self._blind = self.task._blindfolded = True
+        try:
+            yield self
+        finally:
+            self._blind = self.task._blindfolded = False
+
+    def _check_sight(self, what: str) -> None:
+        if self._blind:
+            raise BlindfoldError(f"{self.task.name}: the force-blind expert read {what}")
+
+    def pad_forces(self) -> np.ndarray:
+        """``(5, 3)`` true resultant force on each pad (N, pad frame; +z presses): what touch feels."""
+        self._check_sight("the pad forces")
+        return self.true_tactile.sum(1, dtype=np.float64)
+
+    def pad_slip(self) -> np.ndarray:
+        """``(5,)`` share of each pad's loaded taxels that slip (0 while the pad sticks, 1 sliding)."""
+        self._check_sight("the pads' slip")
+        return self.reader.slip_share.copy()
+
+    def contact_force(self, geoms_a, geoms_b=None) -> float:
+        """Total normal force (N) of the contacts between geom sets ``a`` and ``b`` (``b=None``:
+        any other geom). ``a`` and ``b`` are ids or boolean masks over the model's geoms."""
+        self._check_sight("a contact force")
+        return self.reader.normal_force_between(self.data, _mask(self.model, geoms_a), _mask(self.model, geoms_b))
 
     def set_robot_qpos(self, q: np.ndarray) -> None:
         """Teleport the robot (tests and hand-made states); also sets the servo targets."""
@@ -212,3 +308,15 @@ class TactileHandSim:
         self.data.qvel[self.dof_adr] = 0.0
         self.data.ctrl[:STATE_DIM] = np.clip(q, self.low, self.high)
         mujoco.mj_forward(self.model, self.data)
+
+
+def _mask(model: mujoco.MjModel, geoms) -> np.ndarray | None:
+    """A boolean mask over the model's geoms from ids or a mask (None stays None)."""
+    if geoms is None:
+        return None
+    g = np.asarray(geoms)
+    if g.dtype == bool:
+        return g
+    mask = np.zeros(model.ngeom, dtype=bool)
+    mask[np.atleast_1d(g).astype(int)] = True
+    return mask

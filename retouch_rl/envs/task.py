@@ -8,11 +8,19 @@ The life of a task inside an env (``TactileHandSim``):
 
 1. ``build(spec, cfg)`` once: add the task's bodies, joints and geoms to the ``MjSpec``.
 2. ``bind(sim)`` once, after compiling: look up ids, remember nominal model values.
-3. ``reset(sim, rng)`` per episode: the robot is already at its home posture; randomize the
-   task (poses, masses, friction, heights, the setting's twist) with the given generator only.
+3. ``reset(sim, rng)`` per episode: the robot is already at its home posture; randomize what the
+   cameras may show (poses, heights) from ``rng`` and the hidden physical properties (masses,
+   springs, friction, limits) from ``self.hidden_rng`` with ``set_hidden``, so two episodes can
+   differ in their hidden properties alone.
 4. Per control step: ``before_step(sim)`` (e.g. apply a disturbance force), the physics, then
    ``evaluate(sim)`` which updates the rubric from sim state and returns a ``TaskStatus``.
-5. ``expert(sim)`` at any time: the scripted closed-loop command ``(18,)`` from privileged state.
+5. ``expert(sim, blind=None)`` at any time: the scripted closed-loop command ``(18,)``. With
+   ``blind`` set it is the *force-blind* expert of the touch audit: the same controller, with its
+   one force or travel parameter fixed at ``blind``, run under ``sim.blindfold()`` where touch,
+   contact forces and the hidden properties raise ``BlindfoldError``.
+
+Settings are data (``retouch_rl.envs.params``): ``params[setting]`` declares each setting's
+parameters; the values of an episode are ``self.p``.
 """
 from __future__ import annotations
 
@@ -24,6 +32,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Iterator
 
 import numpy as np
+
+from retouch_rl.envs.params import Param, ParamValues, resolve
+from retouch_rl.envs.sensor import SENSOR_FAULTS
 
 if TYPE_CHECKING:  # pragma: no cover
     import mujoco
@@ -48,14 +59,33 @@ class TaskStatus:
     """The rubric's view of the current state.
 
     Attributes:
-        credit: score earned so far in [0, 1]; never decreases within an episode.
+        credit: score earned so far in [0, 1]. It only drops where the rubric takes a stage back
+            (e.g. a plunger bottomed out); see ``Task.award``.
         success: the task is complete (full credit); the env terminates.
         rubric: named rubric items -> whether each is earned (for ``info`` and videos).
+        failure: why the task failed for good (a broken button, a crushed bottle); the env then
+            terminates with ``termination="failure"`` and ``info["reason"]`` says why.
     """
 
     credit: float = 0.0
     success: bool = False
     rubric: dict[str, bool] = field(default_factory=dict)
+    failure: str | None = None
+
+
+class BlindfoldError(RuntimeError):
+    """A force-blind expert read touch, a contact force or a hidden property."""
+
+
+@dataclass(frozen=True)
+class BlindSweep:
+    """The force-blind expert's one force or travel parameter and the fixed values it is swept
+    over (at least 8, spanning what the full expert commands)."""
+
+    name: str
+    unit: str
+    values: tuple[float, ...]
+    doc: str = ""
 
 
 class Task(ABC):
@@ -65,12 +95,56 @@ class Task(ABC):
     instruction: ClassVar[str] = ""
     settings: ClassVar[tuple[str, ...]] = ("standard",)
     timeout_s: ClassVar[float] = 60.0
+    # Per setting, its parameters; "standard"'s hold in every setting (see ``params.py``).
+    params: ClassVar[dict[str, dict[str, Param]]] = {}
+    # The force-blind expert's swept parameter (the touch audit); None: the task has none yet.
+    blind: ClassVar[BlindSweep | None] = None
 
-    def __init__(self, setting: str = "standard"):
-        if setting not in self.settings:
-            raise ValueError(f"task {self.name}: unknown setting {setting!r}; valid settings: {list(self.settings)}")
+    def __init__(self, setting: str = "standard", setting_params: Mapping | None = None):
+        valid = self.all_settings()
+        if setting not in valid:
+            raise ValueError(f"task {self.name}: unknown setting {setting!r}; valid settings: {list(valid)}")
         self.setting = setting
         self.status = TaskStatus()
+        self.configure(setting_params)
+        self._hidden: dict[str, float] = {}
+        self._blindfolded = False
+        self.hidden_rng = np.random.default_rng(0)
+
+    @classmethod
+    def all_settings(cls) -> tuple[str, ...]:
+        """The task's own settings, then the sensor-fault settings every task has."""
+        return tuple(cls.settings) + tuple(f for f in SENSOR_FAULTS if f not in cls.settings)
+
+    @classmethod
+    def param_spec(cls, setting: str = "standard") -> dict[str, Param]:
+        """The parameters of ``setting``: the standard ones, then the setting's own."""
+        spec = dict(cls.params.get("standard", {}))
+        spec.update(cls.params.get(setting, {}) if setting != "standard" else {})
+        spec.update(SENSOR_FAULTS.get(setting, {}))
+        return spec
+
+    def configure(self, setting_params: Mapping | None = None) -> ParamValues:
+        """Set this setting's parameter values (defaults overridden by ``setting_params``)."""
+        self.p = resolve(self.param_spec(self.setting), setting_params, f"task {self.name} ({self.setting})")
+        return self.p
+
+    @property
+    def physical_setting(self) -> str:
+        """The setting the task's physics follows: a sensor fault changes only the sensor."""
+        return "standard" if self.setting in SENSOR_FAULTS and self.setting not in self.settings else self.setting
+
+    # ---- hidden properties ---------------------------------------------------------------------
+    def set_hidden(self, **values: float) -> None:
+        """Record this episode's hidden physical properties (what no camera shows)."""
+        self._hidden.update({k: float(v) for k, v in values.items()})
+
+    @property
+    def hidden(self) -> Mapping[str, float]:
+        """This episode's hidden properties; refused to a force-blind expert."""
+        if self._blindfolded:
+            raise BlindfoldError(f"{self.name}: the force-blind expert read a hidden property")
+        return dict(self._hidden)
 
     # ---- hooks ---------------------------------------------------------------------------------
     @abstractmethod
@@ -81,8 +155,10 @@ class Task(ABC):
         """Look up model ids after compile. Default: nothing."""
 
     def reset(self, sim: "TactileHandSim", rng: np.random.Generator) -> None:
-        """Randomize the episode from ``rng`` alone. Subclasses call ``super().reset`` first."""
+        """Randomize the episode: what may be seen from ``rng``, the hidden properties from
+        ``self.hidden_rng``. Subclasses call ``super().reset`` first."""
         self.status = TaskStatus()
+        self._hidden = {}
 
     def before_step(self, sim: "TactileHandSim") -> None:
         """Called before each control step's physics (disturbances, dynamic lights). Default: nothing."""
@@ -92,18 +168,26 @@ class Task(ABC):
         """Update and return the rubric status from the current sim state (use ``award``)."""
 
     @abstractmethod
-    def expert(self, sim: "TactileHandSim") -> np.ndarray:
+    def expert(self, sim: "TactileHandSim", blind: float | None = None) -> np.ndarray:
         """The scripted expert's ``(18,)`` absolute joint command at the current state.
 
         Closed loop: it must act sensibly from any reachable state (DAgger queries it on the
-        learner's states), so derive the phase from the state, not from a clock alone."""
+        learner's states), so derive the phase from the state, not from a clock alone. With
+        ``blind`` set, the force-blind variant (see the module docstring)."""
 
     # ---- helpers -------------------------------------------------------------------------------
-    def award(self, credit: float, success: bool = False, **rubric: bool) -> TaskStatus:
-        """Record the credit of the current state, keeping the episode's best (credit never drops)."""
-        best = max(self.status.credit, float(credit))
-        merged = {k: self.status.rubric.get(k, False) or v for k, v in rubric.items()}
-        self.status = TaskStatus(min(best, 1.0), self.status.success or success, merged)
+    def award(self, credit: float, success: bool = False, failure: str | None = None, keep_best: bool = True,
+              **rubric: bool) -> TaskStatus:
+        """Record the credit of the current state.
+
+        By default the episode keeps its best credit and rubric items once earned stay earned;
+        ``keep_best=False`` sets the credit and items as given (a stage lost by overshooting).
+        ``failure`` ends the episode for good with that reason."""
+        if keep_best:
+            credit = max(self.status.credit, float(credit))
+            rubric = {k: self.status.rubric.get(k, False) or v for k, v in rubric.items()}
+        self.status = TaskStatus(min(float(credit), 1.0), self.status.success or success, dict(rubric),
+                                 self.status.failure or failure)
         return self.status
 
 
@@ -157,8 +241,8 @@ def task_class(name: str) -> type[Task]:
     return _REGISTRY[name]
 
 
-def make_task(name: str, setting: str = "standard") -> Task:
-    return task_class(name)(setting)
+def make_task(name: str, setting: str = "standard", setting_params: Mapping | None = None) -> Task:
+    return task_class(name)(setting, setting_params)
 
 
 def task_id(name: str) -> int:
@@ -171,7 +255,7 @@ class _Settings(Mapping):
     """``SETTINGS[task]``: the valid settings of each implemented task ("standard" first)."""
 
     def __getitem__(self, name: str) -> tuple[str, ...]:
-        return task_class(name).settings
+        return task_class(name).all_settings()
 
     def __contains__(self, name: object) -> bool:
         return name in registered_tasks()

@@ -37,13 +37,15 @@ class TactileHandTorchEnv(EnvBase):
         expert_labels: bool = False,
         cfg: SimConfig | None = None,
         device: str | torch.device = "cpu",
+        setting_params: dict | None = None,
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs: expected >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
         batch = torch.Size([self.num_envs]) if self.num_envs > 1 else torch.Size([])
         super().__init__(batch_size=batch, device=device)
-        self.envs = [TactileHandEnv(task, setting, render, image_size, cfg) for _ in range(self.num_envs)]
+        self.envs = [TactileHandEnv(task, setting, render, image_size, cfg, setting_params=setting_params)
+                     for _ in range(self.num_envs)]
         self.task = task
         self.setting = setting
         self.render_images = bool(render)
@@ -185,11 +187,14 @@ def make_env(
     image_size: int = 96,
     seed: int = 0,
     expert_labels: bool = False,
+    setting_params: dict | None = None,
     **kw,
 ) -> TactileHandTorchEnv:
     """A TorchRL env of ``task`` (one of ``TASKS``) in ``setting`` (one of ``SETTINGS[task]``).
 
-    Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or ``cfg=SimConfig(...)``.
+    ``setting_params`` overrides the setting's parameters (``Task.params``; ``retouch-rl show-env``
+    lists them). Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or
+    ``cfg=SimConfig(...)``.
     """
     cfg = kw.pop("cfg", None) or SimConfig()
     fields = set(SimConfig.__dataclass_fields__)
@@ -197,4 +202,5 @@ def make_env(
     if unknown:
         raise ValueError(f"make_env: unknown options {unknown}; valid SimConfig fields: {sorted(fields)}")
     cfg = cfg.with_(**kw) if kw else cfg
-    return TactileHandTorchEnv(task, setting, num_envs, render, image_size, seed, expert_labels, cfg)
+    return TactileHandTorchEnv(task, setting, num_envs, render, image_size, seed, expert_labels, cfg,
+                               setting_params=setting_params)

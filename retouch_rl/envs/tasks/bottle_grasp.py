@@ -126,7 +126,7 @@ class BottleGrasp(Task):
         return self.award(credit, success=held, lifted=lifted, held=held)
 
     # ---- expert --------------------------------------------------------------------------------
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         d = sim.data
         bottle = d.xpos[self.body].copy()
         site = sim.grasp_site

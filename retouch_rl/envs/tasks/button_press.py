@@ -77,7 +77,7 @@ class ButtonPress(Task):
         pressed = self.travel(sim) >= PRESSED
         return self.award(1.0 if pressed else 0.0, success=pressed, pressed=pressed)
 
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         d = sim.data
         top = d.geom_xpos[self.cap] + np.array([0.0, 0.0, CAP_HALF])
         tip = d.site_xpos[self.tip]  # lowest point of the index pad

@@ -204,7 +204,7 @@ class CabinetRetrieval(Task):
         in_palm = abs(rel[0] - GRASP_DEPTH + HANDLE_GRASP_Y) < 0.025 and abs(rel[1]) < 0.04
         return closed and in_palm and self._touching(sim, self.handle_geom)[0] >= 2
 
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         d = sim.data
         g = d.site_xpos[sim.grasp_site].copy()
         rot = rotate_toward(d.xmat[sim.ik.hand_body].reshape(3, 3), hand_side(), 0.08)

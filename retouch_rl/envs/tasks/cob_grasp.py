@@ -174,7 +174,7 @@ class CobGrasp(Task):
         return self.award(credit, success=held, lifted=lifted, stable_grasp=stable, held=held)
 
     # ---- expert --------------------------------------------------------------------------------
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         d = sim.data
         rot = hand_down()
         cob = d.xpos[self.body].copy()

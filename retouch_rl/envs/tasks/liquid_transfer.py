@@ -270,7 +270,7 @@ class LiquidTransfer(Task):
         r = d.xmat[sim.ik.hand_body].reshape(3, 3)
         return r.T @ (d.xpos[self.body] - d.xpos[sim.ik.hand_body])
 
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         d = sim.data
         g = d.site_xpos[sim.grasp_site].copy()
         hand_now = d.xmat[sim.ik.hand_body].reshape(3, 3)

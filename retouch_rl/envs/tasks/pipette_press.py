@@ -154,7 +154,7 @@ class PipettePress(Task):
         return self.award(credit, success=half, grasped=grasped, third=third, half=half)
 
     # ---- expert --------------------------------------------------------------------------------
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         d = sim.data
         goal_rot = hand_side(self.yaw)
         hand_now = d.xmat[sim.ik.hand_body].reshape(3, 3)

@@ -150,7 +150,7 @@ class SpongeWipe(Task):
         return self.award(0.5 * some + 0.5 * every, success=every, some_removed=some, all_removed=every)
 
     # ---- expert --------------------------------------------------------------------------------
-    def expert(self, sim):
+    def expert(self, sim, blind=None):
         d = sim.data
         rot = hand_palm_down(PITCH)
         # Control the point between the index, middle and ring pads *of the straight hand*, rigid
