@@ -1,5 +1,8 @@
 # retouch-rl collect: scripted-expert demonstrations into a dataset folder (docs/dataset.md).
 # Example: retouch-rl collect task=all episodes=129 out=data/xht_sim   (7 x 129 ~ the paper's 900)
+defaults:
+  - sensor: default   # the tactile skin's errors; sensor=ideal for the true taxel forces
+  - _self_
 task: all             # a task name (retouch_rl.envs.TASKS) or all (every implemented task)
 episodes: 10          # successful demonstrations wanted per task; rerunning resumes up to this
 setting: standard     # one of SETTINGS[task]

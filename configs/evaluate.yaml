@@ -1,6 +1,9 @@
 # retouch-rl evaluate: rubric scores per task and setting [SPEC 7], under an execution schedule [SPEC 5].
 # Example: retouch-rl evaluate checkpoint=runs/train/<run>/policy.safetensors tasks=all settings=standard,pull rollouts=20
 #          retouch-rl evaluate policy=expert tasks=ButtonPress rollouts=5
+defaults:
+  - sensor: default   # the tactile skin's errors; sensor=ideal for the true taxel forces
+  - _self_
 policy: retouch       # retouch (a checkpoint under the multi-rate schedule) | expert (the scripted experts)
 checkpoint: null      # deployable export folder, training checkpoint, or train run folder
 tasks: all            # all, a comma list (ButtonPress,BottleGrasp) or a list

@@ -143,6 +143,7 @@ class EvalPlan:
     videos: int = 2  # per (setting, task), the first rollouts
     max_steps: int | None = None  # None: the task's timeout
     out_dir: str | Path = "eval"
+    env_kwargs: dict = field(default_factory=dict)  # SimConfig fields for make_env (e.g. sensor=...)
 
 
 def evaluate(
@@ -174,7 +175,7 @@ def evaluate(
         for task in tasks:
             policy = make_policy()
             env = make_env(task, setting, render=render, image_size=plan.image_size, seed=plan.seed,
-                           expert_labels=expert)
+                           expert_labels=expert, **plan.env_kwargs)
             reset_rng = getattr(policy, "reset_rng", None)
             if callable(getattr(policy, "make_tensordict_primer", None)):
                 env = TransformedEnv(env, policy.make_tensordict_primer())

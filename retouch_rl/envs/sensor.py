@@ -26,8 +26,9 @@ from collections import deque
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
+from numba import njit
 
-from retouch_rl.envs.params import Param
+from retouch_rl.envs.params import Param, draw
 from retouch_rl.schema import FINGERS
 
 
@@ -65,16 +66,27 @@ class SensorConfig:
     def with_(self, **kw) -> "SensorConfig":
         return replace(self, **kw).validate()
 
+    @classmethod
+    def from_dict(cls, values) -> "SensorConfig":
+        """From a config node (Hydra's ``sensor`` group); unknown keys are named."""
+        values = dict(values)
+        unknown = sorted(set(values) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"sensor: unknown keys {unknown}; valid: {sorted(cls.__dataclass_fields__)}")
+        return cls(**{k: float(v) if k != "latency_frames" else int(v) for k, v in values.items()}).validate()
+
 
 _FINGER = Param(1, f"the faulty finger, an index into {list(FINGERS)}", minimum=0)
-_START = Param(2.0, "sim time the fault starts, s", train=(1.0, 4.0), test=(0.5, 8.0), minimum=0.0)
+_START = Param((1.0, 4.0), "sim time the fault starts (drawn per episode from a range), s", train=(1.0, 4.0),
+               test=(0.5, 8.0), minimum=0.0)
 SENSOR_FAULTS: dict[str, dict[str, Param]] = {
     "dead_finger": {"fault_finger": _FINGER, "fault_start_s": _START},
     "stuck_finger": {"fault_finger": _FINGER, "fault_start_s": _START},
     "sensor_drift": {
         "fault_finger": _FINGER,
         "fault_start_s": _START,
-        "drift_rate": Param(0.2, "offset growth per taxel, N/s (normal axis; 30 % on each shear axis)",
+        "drift_rate": Param((0.05, 0.2), "offset growth per taxel (drawn per episode from a range), N/s, "
+                            "on the normal axis and 30 % of it on each shear axis",
                             train=(0.05, 0.2), test=(0.05, 0.5), minimum=0.0),
     },
 }
@@ -85,6 +97,7 @@ class TactileSensor:
 
     def __init__(self, cfg: SensorConfig, shape: tuple[int, int, int]):
         self.cfg = cfg.validate()
+        self.ideal = cfg.is_ideal
         self.shape = tuple(shape)
         self.fault: str | None = None
         self._queue: deque[np.ndarray] = deque(maxlen=int(cfg.latency_frames) + 1)
@@ -99,13 +112,14 @@ class TactileSensor:
             if not 0 <= finger < self.shape[0] or finger != params["fault_finger"]:
                 raise ValueError(f"setting_params.fault_finger: expected an integer in [0, {self.shape[0] - 1}], "
                                  f"got {params['fault_finger']}")
-            self.fault_finger, self.fault_start = finger, float(params["fault_start_s"])
-            self.drift_rate = float(params.get("drift_rate", 0.0))
+            self.fault_finger = finger
+            self.fault_start = draw(rng, params["fault_start_s"])
+            self.drift_rate = draw(rng, params.get("drift_rate", 0.0))
         self._rng = rng
         c, f = self.cfg, self.shape[0]
-        self._offset = rng.normal(0.0, c.offset_std, self.shape) if c.offset_std else 0.0
-        self._drift = np.zeros((f, 1, 3))
-        self._alive = (rng.random(self.shape[:2]) >= c.dead_fraction)[..., None] if c.dead_fraction else None
+        self._offset = rng.normal(0.0, c.offset_std, self.shape) if c.offset_std else np.zeros(self.shape)
+        self._drift = np.zeros((f, self.shape[2]))
+        self._alive = rng.random(self.shape[:2]) >= c.dead_fraction
         self._stuck: np.ndarray | None = None
         self._queue.clear()
         self._queue.extend([first] * self._queue.maxlen)
@@ -118,23 +132,20 @@ class TactileSensor:
 
     def _report(self, true: np.ndarray, t: float, dt: float) -> np.ndarray:
         c = self.cfg
-        if c.is_ideal and self.fault is None:
+        if self.ideal and self.fault is None:
             return true.astype(np.float32, copy=True)
-        out = true.astype(np.float64)
-        if c.noise_rel or c.noise_floor:
-            out = out + self._rng.standard_normal(self.shape) * (c.noise_rel * np.abs(out) + c.noise_floor)
         if c.drift_std and dt > 0:
-            self._drift = self._drift + self._rng.normal(0.0, c.drift_std * np.sqrt(dt), self._drift.shape)
-        out = out + self._offset + self._drift
-        if self._alive is not None:
-            out = out * self._alive
-        out = self._apply_fault(out, t)
-        return np.clip(out, -c.saturation, c.saturation).astype(np.float32)
+            self._drift += self._rng.normal(0.0, c.drift_std * np.sqrt(dt), self._drift.shape)
+        out = np.empty(self.shape, np.float32)
+        _corrupt(true, self._rng, c.noise_rel, c.noise_floor, self._offset, self._drift, self._alive,
+                 c.saturation, out)
+        return self._apply_fault(out, t)
 
     def _apply_fault(self, out: np.ndarray, t: float) -> np.ndarray:
         if self.fault is None or t < self.fault_start:
             return out
         f = self.fault_finger
+        sat = self.cfg.saturation
         if self.fault == "dead_finger":
             out[f] = 0.0
         elif self.fault == "stuck_finger":
@@ -142,5 +153,19 @@ class TactileSensor:
                 self._stuck = out[f].copy()
             out[f] = self._stuck
         else:  # sensor_drift
-            out[f] += self.drift_rate * (t - self.fault_start) * np.array([0.3, 0.3, 1.0])
+            out[f] = np.clip(out[f] + self.drift_rate * (t - self.fault_start) * np.array([0.3, 0.3, 1.0]), -sat, sat)
         return out
+
+
+@njit(cache=True)
+def _corrupt(true, rng, noise_rel, noise_floor, offset, drift, alive, saturation, out):
+    """``out[f, j, a]``: the true force plus noise (``noise_rel * abs(f) + noise_floor`` std), the
+    episode's offset and the finger's drift, zero on dead taxels, clipped to the saturation.
+    One fused pass (the control loop runs it every step); ``rng`` is the episode's generator."""
+    n_f, n_j, n_a = true.shape
+    for f in range(n_f):
+        for j in range(n_j):
+            for a in range(n_a):
+                x = true[f, j, a]
+                x += rng.standard_normal() * (noise_rel * abs(x) + noise_floor) + offset[f, j, a] + drift[f, a]
+                out[f, j, a] = min(max(x, -saturation), saturation) if alive[f, j] else 0.0

@@ -54,6 +54,7 @@ class AuditRow:
     blind: dict[str, float] = field(default_factory=dict)  # swept value -> mean score
     best_blind_value: float | None = None
     best_blind: float | None = None
+    hidden: list[str] = field(default_factory=list)  # the task's hidden properties
     vision_max_px: int | None = None  # largest per-channel difference, 0-255
     vision_changed_px: int | None = None  # pixels that differ at all, summed over views and instants
     parallel_share: float | None = None
@@ -63,22 +64,25 @@ class AuditRow:
     def gap(self) -> float | None:
         return None if self.best_blind is None else self.full - self.best_blind
 
-    def passed(self) -> dict[str, bool]:
+    def passed(self, vision: bool = True) -> dict[str, bool]:
+        """Each criterion of the module docstring; a task with no blind sweep or no hidden property
+        fails those. ``vision=False``: the probe was not run, so it is not judged."""
         t = THRESHOLDS
-        out = {"full": self.full >= t["full_min"]}
-        if self.best_blind is not None:
-            out["blind"] = self.best_blind <= t["blind_max"]
-            out["gap"] = self.gap >= t["gap_min"]
-        if self.parallel_share is not None:
-            out["shear"] = self.parallel_share <= t["parallel_max"]
-        if self.vision_max_px is not None:
+        out = {
+            "full": self.full >= t["full_min"],
+            "hidden": bool(self.hidden),
+            "blind": self.best_blind is not None and self.best_blind <= t["blind_max"],
+            "gap": self.gap is not None and self.gap >= t["gap_min"],
+            "shear": self.parallel_share is not None and self.parallel_share <= t["parallel_max"],
+        }
+        if vision:
             out["vision"] = self.vision_max_px == 0
         return out
 
-    def to_json(self) -> dict:
+    def to_json(self, vision: bool = True) -> dict:
         d = asdict(self)
         d["gap"] = self.gap
-        d["passed"] = self.passed()
+        d["passed"] = self.passed(vision)
         return d
 
 
@@ -173,11 +177,18 @@ def audit(task: str, setting: str = "standard", seeds=range(20), workers: int = 
             row.blind[f"{float(v):g}"] = float(np.mean(scores))
         best = max(row.blind, key=row.blind.get)
         row.best_blind_value, row.best_blind = float(best), row.blind[best]
-    if vision:
-        probe = vision_probe(task, setting, seeds[0], image_size)
-        if probe is not None:
-            row.vision_max_px, row.vision_changed_px = probe
+    row.hidden = _hidden_names(task, setting, seeds[0])
+    if vision and row.hidden:
+        row.vision_max_px, row.vision_changed_px = vision_probe(task, setting, seeds[0], image_size)
     return row
+
+
+def _hidden_names(task: str, setting: str, seed: int) -> list[str]:
+    from retouch_rl.envs.sim import TactileHandSim
+
+    sim = TactileHandSim(task, setting)
+    sim.reset(seed)
+    return sorted(sim.task.hidden)
 
 
 def _job(args) -> Episode:

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from retouch_rl.collectors.builders import shutdown_collector
 from retouch_rl.data import EpisodeWriter, finalize_dataset
 from retouch_rl.data import format as fmt
+from retouch_rl.envs.sensor import SensorConfig
 from retouch_rl.layout import builtin_layout
 from retouch_rl.schema import VIEWS, Keys
 
@@ -127,8 +128,10 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
     fmt.write_json_atomic(writer.root / STATE_FILE, state)  # before any episode: a resumed run never reuses seeds
     workers = resolve_workers(cfg.num_workers)
     seeds = [round_seed(int(cfg.seed), task_index(task), cfg.setting, rnd, w) for w in range(workers)]
+    sensor = SensorConfig.from_dict(cfg.sensor)
     env_fns = [
-        functools.partial(make_env, task, cfg.setting, render=True, image_size=int(cfg.image_size), seed=s, expert_labels=True)
+        functools.partial(make_env, task, cfg.setting, render=True, image_size=int(cfg.image_size), seed=s,
+                          expert_labels=True, sensor=sensor)
         for s in seeds
     ]
     collector = make_collector(env_fns, int(cfg.frames_per_batch))

@@ -18,6 +18,7 @@ from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.collectors.schedules import make_schedule
+from retouch_rl.envs.sensor import SensorConfig
 
 POLICIES = ("retouch", "expert")
 
@@ -61,6 +62,7 @@ def main(cfg: DictConfig) -> None:
         plan=resolve_settings(settings, tasks, SETTINGS), rollouts=int(cfg.rollouts), seed=int(cfg.seed),
         image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
         out_dir=Path(cfg.out_dir) if cfg.out_dir else Path.cwd(),
+        env_kwargs={"sensor": SensorConfig.from_dict(cfg.sensor)},
     )
     make, label = policy_factory(cfg)
     table = evaluate(make, plan, label=label, expert=cfg.policy == "expert",

@@ -1,9 +1,10 @@
-"""Write a PNG of a task's three camera views and a tactile heat-map per finger.
+"""List a task setting's parameters; write a PNG of its three views and a tactile heat-map per finger.
 
 ``retouch-rl show-env task=BottleGrasp [setting=pull seed=0 expert_steps=200 out=show.png]``:
-resets the task with ``seed``, lets the scripted expert act for ``expert_steps`` control steps
-(so the picture shows contact), then draws the wrist/front/side views and the five pads' taxel
-force norms (12 x 10 grid each, fingertip row at the top).
+prints the setting's parameters (defaults, training and test ranges; pass ``setting_params`` to
+change them), resets the task with ``seed``, lets the scripted expert act for ``expert_steps``
+control steps (so the picture shows contact), then draws the wrist/front/side views and the five
+pads' taxel force norms (12 x 10 grid each, fingertip row at the top). ``image=false`` only lists.
 """
 from __future__ import annotations
 
@@ -22,9 +23,23 @@ from retouch_rl.layout import builtin_layout  # noqa: E402
 from retouch_rl.schema import FINGERS, VIEWS  # noqa: E402
 
 
-def snapshot(task: str, setting: str, seed: int, expert_steps: int, image_size: int):
+def params_table(task: str, setting: str) -> str:
+    """The setting's parameters as a markdown table."""
+    from retouch_rl.envs.params import describe
+    from retouch_rl.envs.task import task_class
+
+    rows = describe(task_class(task).param_spec(setting))
+    if not rows:
+        return f"{task} ({setting}): no parameters\n"
+    lines = [f"{task} ({setting}) parameters (setting_params=...):", "",
+             "| name | default | train | test | meaning |", "|---|---|---|---|---|"]
+    lines += [f"| {' | '.join(r)} |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def snapshot(task: str, setting: str, seed: int, expert_steps: int, image_size: int, setting_params=None):
     """``(images, tactile (5, 120, 3), info)`` after ``expert_steps`` expert steps from reset."""
-    env = TactileHandEnv(task, setting, render=False, image_size=image_size)
+    env = TactileHandEnv(task, setting, render=False, image_size=image_size, setting_params=setting_params)
     env.reset(seed=seed)
     for _ in range(int(expert_steps)):
         if env.sim.termination is not None:
@@ -62,8 +77,15 @@ def draw(images: dict, tactile: np.ndarray, title: str, out: Path) -> None:
 
 
 def main(cfg: DictConfig) -> None:
+    from omegaconf import OmegaConf
+
+    print(params_table(cfg.task, cfg.setting))
+    if not cfg.image:
+        return
     out = Path(cfg.out or f"show_env_{cfg.task}_{cfg.setting}.png")
-    images, tactile, info = snapshot(cfg.task, cfg.setting, int(cfg.seed), int(cfg.expert_steps), int(cfg.image_size))
+    given = OmegaConf.to_object(cfg.setting_params) if cfg.setting_params else None
+    images, tactile, info = snapshot(cfg.task, cfg.setting, int(cfg.seed), int(cfg.expert_steps), int(cfg.image_size),
+                                     given)
     title = f"{cfg.task} ({cfg.setting}, seed {cfg.seed}) after {cfg.expert_steps} expert steps: score {info['score']:.2f}"
     draw(images, tactile, title, out)
     print(f"wrote {out}")
