@@ -139,3 +139,18 @@ def test_nan_in_a_stored_window_names_the_file(tmp_path):
     loader = make_window_loader(DemoDataset(tmp_path / "d"), batch_size=4, augment=False, mode="epoch", shuffle=False)
     with pytest.raises(ValueError, match="action.memmap: NaN"):
         list(loader)
+
+
+def test_tactile_augmentation_comes_from_the_data_config(ds):
+    from retouch_rl.data.window_sampler import loader_from_config
+
+    base = {"batch_size": 4, "seed": 0, "augment": False}
+    clean = loader_from_config(base, dataset=ds).get_batch(0)
+    noisy = loader_from_config({**base, "tactile_augment": {"noise": 0.1}}, dataset=ds).get_batch(0)
+    off = loader_from_config({**base, "tactile_augment": {"noise": 0.0}}, dataset=ds).get_batch(0)
+    assert torch.equal(clean[Keys.TACTILE_WINDOW], off[Keys.TACTILE_WINDOW])
+    err = noisy[Keys.TACTILE_WINDOW] - clean[Keys.TACTILE_WINDOW]
+    assert err.std() == pytest.approx(0.1, rel=0.1)
+    assert torch.equal(noisy[Keys.ACTION_CHUNK], clean[Keys.ACTION_CHUNK])
+    with pytest.raises(ValueError, match=r"data.tactile_augment: unknown keys \['nosie'\]"):
+        loader_from_config({**base, "tactile_augment": {"nosie": 0.1}}, dataset=ds)

@@ -14,3 +14,9 @@ augment:              # SPEC 6
   crop_area: 0.95     # base view only: random crop keeping 95% of the area ...
   rotation_deg: 5.0   # ... and a random rotation within +-5 degrees
   base_view: front
+tactile_augment:      # sensor errors on the observed tactile windows (retouch_rl/data/tactile_augment.py); 0 = off
+  dropout: 0.0        # probability a taxel reads 0 in a frame
+  gain_drift: 0.0     # std of a per-finger gain factor
+  dead_taxels: 0.0    # probability a taxel reads 0 in every frame of a sample
+  noise: 0.0          # additive noise std, N
+  time_jitter: 0      # the tactile stream lags by 0..k frames

@@ -26,6 +26,7 @@ from tensordict import TensorDict
 from ..schema import Keys
 from . import format as fmt
 from .augment import AugmentConfig, augment_images
+from .tactile_augment import TactileAugmentConfig, augment_tactile
 from .dataset import DemoDataset
 from .windows import read_windows
 
@@ -143,8 +144,10 @@ class WindowLoader:
         augment: AugmentConfig | None,
         num_batches: int | None = None,
         check_finite: bool = True,
+        tactile_augment: TactileAugmentConfig | None = None,
     ) -> None:
         self.dataset, self.sampler, self.augment = dataset, sampler, augment
+        self.tactile_augment = tactile_augment if tactile_augment is not None and tactile_augment.active else None
         self.num_batches, self.check_finite = num_batches, check_finite
         self.position = 0  # batches handed out so far
 
@@ -181,11 +184,18 @@ class WindowLoader:
         if self.check_finite:
             self._check_finite(td)
         if self.augment is not None:
-            g = torch.Generator().manual_seed(int(np.random.default_rng([self.sampler.seed, k, self.sampler.rank, 1]).integers(2**62)))
-            images = augment_images({v: td[Keys.IMAGES, v] for v in self.dataset.meta.views}, self.augment, g)
+            images = augment_images({v: td[Keys.IMAGES, v] for v in self.dataset.meta.views}, self.augment,
+                                    self._generator(k, 1))
             for v, x in images.items():
                 td[Keys.IMAGES, v] = x
+        if self.tactile_augment is not None:
+            augment_tactile(td, self.tactile_augment, self._generator(k, 2))
         return td
+
+    def _generator(self, k: int, stream: int) -> torch.Generator:
+        """Batch ``k``'s generator for one augmentation stream: a pure function of (seed, k, rank)."""
+        seq = np.random.default_rng([self.sampler.seed, k, self.sampler.rank, stream])
+        return torch.Generator().manual_seed(int(seq.integers(2**62)))
 
     def _check_finite(self, td: TensorDict) -> None:
         # The statistics pass already checked every stored episode; this cheap check of each
@@ -221,12 +231,14 @@ def make_window_loader(
     shuffle: bool = True,
     num_batches: int | None = None,
     check_finite: bool = True,
+    tactile_augment: TactileAugmentConfig | None = None,
 ) -> WindowLoader:
     """A loader of window batches from ``split`` of ``dataset`` (see the module docstring).
 
     ``task_weights``: None (proportional to data), ``"uniform"``, or ``{task: weight}`` (tasks not
     listed get weight 0, which also selects tasks). ``augment``: True for SPEC 6 defaults, an
-    ``AugmentConfig``, or False.
+    ``AugmentConfig``, or False. ``tactile_augment``: sensor-error augmentation of the observed
+    tactile windows (``data/tactile_augment.py``), None for none.
     """
     ids = dataset.split.ids(split)
     if not ids:
@@ -242,7 +254,8 @@ def make_window_loader(
         world_size=world_size,
     )
     aug = AugmentConfig() if augment is True else (augment or None)
-    return WindowLoader(dataset, sampler, augment=aug, num_batches=num_batches, check_finite=check_finite)
+    return WindowLoader(dataset, sampler, augment=aug, num_batches=num_batches, check_finite=check_finite,
+                        tactile_augment=tactile_augment)
 
 
 def loader_from_config(
@@ -256,6 +269,10 @@ def loader_from_config(
     aug = cfg.get("augment", True)
     if isinstance(aug, Mapping):
         aug = AugmentConfig(**{k: v for k, v in aug.items() if k != "enabled"}) if aug.get("enabled", True) else False
+    tactile = cfg.get("tactile_augment") or {}
+    known = set(TactileAugmentConfig.__dataclass_fields__)
+    if set(tactile) - known:
+        raise ValueError(f"data.tactile_augment: unknown keys {sorted(set(tactile) - known)}; valid: {sorted(known)}")
     tw = cfg.get("task_weights")
     dataset = dataset if dataset is not None else DemoDataset(cfg["dir"])
     return make_window_loader(
@@ -270,4 +287,5 @@ def loader_from_config(
         mode=cfg.get("mode", "random"),
         shuffle=bool(cfg.get("shuffle", True)),
         num_batches=cfg.get("num_batches"),
+        tactile_augment=TactileAugmentConfig(**tactile) if tactile else None,
     )
