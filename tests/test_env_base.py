@@ -156,3 +156,14 @@ def test_the_control_rate_is_configurable():
     t0 = sim.time
     env.rand_step()
     assert sim.time - t0 == pytest.approx(0.01)
+
+
+def test_a_task_module_that_fails_to_import_is_named_when_its_task_is_asked_for(monkeypatch):
+    from retouch_rl.envs import task as registry
+
+    registry.task_class("ButtonPress")  # load every module first
+    monkeypatch.delitem(registry._REGISTRY, "CobGrasp")
+    monkeypatch.setitem(registry._BROKEN, "retouch_rl.envs.tasks.cob_grasp", SyntaxError("invalid syntax (line 3)"))
+    with pytest.raises(ValueError, match=r"cob_grasp: SyntaxError: invalid syntax"):
+        TactileHandSim("CobGrasp")
+    assert TactileHandSim("ButtonPress").task.name == "ButtonPress"  # the others still work

@@ -201,6 +201,7 @@ class UnknownTaskError(ValueError, KeyError):
 
 _REGISTRY: dict[str, type[Task]] = {}
 _LOADED = False
+_BROKEN: dict[str, Exception] = {}  # task module -> why it failed to import
 
 
 def register_task(cls: type[Task]) -> type[Task]:
@@ -214,14 +215,20 @@ def register_task(cls: type[Task]) -> type[Task]:
 
 
 def _load_tasks() -> None:
-    """Import every module in ``retouch_rl.envs.tasks``; each registers its task."""
+    """Import every module in ``retouch_rl.envs.tasks``; each registers its task. A module that
+    fails to import is remembered, so one broken task file does not take the others down; asking
+    for a task that is not registered then names the failure."""
     global _LOADED
     if _LOADED:
         return
     from retouch_rl.envs import tasks
 
     for info in pkgutil.iter_modules(tasks.__path__):
-        importlib.import_module(f"{tasks.__name__}.{info.name}")
+        module = f"{tasks.__name__}.{info.name}"
+        try:
+            importlib.import_module(module)
+        except Exception as err:  # noqa: BLE001 - reported when a task is asked for
+            _BROKEN[module] = err
     _LOADED = True
 
 
@@ -235,6 +242,9 @@ def task_class(name: str) -> type[Task]:
     """The ``Task`` class registered under ``name``; a ``ValueError`` lists the valid names."""
     _load_tasks()
     if name not in _REGISTRY:
+        if _BROKEN:
+            why = "; ".join(f"{m}: {type(e).__name__}: {e}" for m, e in _BROKEN.items())
+            raise UnknownTaskError(f"task {name!r} is not registered; these task modules failed to import: {why}")
         if name in TASKS:
             raise UnknownTaskError(f"task {name!r} is not implemented in this build; available: {list(registered_tasks())}")
         raise UnknownTaskError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")
