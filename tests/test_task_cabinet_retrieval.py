@@ -1,4 +1,5 @@
-"""Cabinet Retrieval: the rubric on hand-made states, occlusion, randomization, and the expert."""
+"""Cabinet Retrieval: the rubric, the catch and the spill, what the cameras cannot see, and the
+expert that feels the drawer give and finds the beaker by touch."""
 import mujoco
 import numpy as np
 import pytest
@@ -6,7 +7,7 @@ import pytest
 from retouch_rl.envs.expert_utils import hand_side
 from retouch_rl.envs.render import MultiViewRenderer
 from retouch_rl.envs.sim import TactileHandSim
-from retouch_rl.envs.tasks.cabinet_retrieval import BEAKER_HALF, FRICTIONLOSS, MASS_RANGE, OPENED, TRAVEL
+from retouch_rl.envs.tasks.cabinet_retrieval import BEAKER_HALF, FLOOR_Z, OPENED, TRAVEL, CabinetRetrieval
 
 
 @pytest.fixture(scope="module")
@@ -14,9 +15,9 @@ def sim():
     return TactileHandSim("CabinetRetrieval")
 
 
-def _run_expert(sim, until=lambda s: False, max_steps=None):
+def _run_expert(sim, blind=None, until=lambda s: False, max_steps=None):
     while sim.termination is None and not until(sim) and (max_steps is None or sim.steps < max_steps):
-        sim.step(sim.expert_action())
+        sim.step(sim.expert_action(blind))
 
 
 def _set_drawer(sim, opening):
@@ -24,13 +25,23 @@ def _set_drawer(sim, opening):
     mujoco.mj_forward(sim.model, sim.data)
 
 
-def _put_beaker(sim, xy, z=BEAKER_HALF):
+def _put_beaker(sim, xy, z=BEAKER_HALF, quat=(1, 0, 0, 0)):
     adr = sim.task.qadr
-    sim.data.qpos[adr: adr + 7] = [*xy, z, 1, 0, 0, 0]
+    sim.data.qpos[adr: adr + 7] = [*xy, z, *quat]
     sim.data.qvel[:] = 0.0
     mujoco.mj_forward(sim.model, sim.data)
 
 
+def _open_with_beaker_at(sim, seed, depth):
+    """Reset, then the drawer open (its catch let go) with the beaker ``depth`` behind its front."""
+    sim.reset(seed)
+    sim.task._catch(sim, False)
+    _set_drawer(sim, TRAVEL - 0.005)
+    front = sim.task.front(sim)
+    _put_beaker(sim, [front[0], front[1] + depth], z=FLOOR_Z + BEAKER_HALF)
+
+
+# ---- rubric ------------------------------------------------------------------------------------
 def test_a_closed_drawer_scores_zero(sim):
     sim.reset(0)
     for _ in range(10):
@@ -40,6 +51,7 @@ def test_a_closed_drawer_scores_zero(sim):
 
 def test_an_open_drawer_scores_half_and_keeps_it_when_pushed_shut(sim):
     sim.reset(1)
+    sim.task._catch(sim, False)
     _set_drawer(sim, 0.5 * TRAVEL)
     assert sim.task.evaluate(sim).credit == 0.0  # half way is not open
     _set_drawer(sim, OPENED * TRAVEL + 0.01)
@@ -51,6 +63,7 @@ def test_an_open_drawer_scores_half_and_keeps_it_when_pushed_shut(sim):
 
 def test_a_released_beaker_on_the_mat_scores_one(sim):
     sim.reset(2)
+    sim.task._catch(sim, False)
     _set_drawer(sim, TRAVEL)
     mat = sim.data.xpos[sim.task.mat][:2].copy()
     _put_beaker(sim, mat + [0.08, 0.0])  # on the table but off the mat
@@ -62,45 +75,61 @@ def test_a_released_beaker_on_the_mat_scores_one(sim):
     assert sim.status.credit == 1.0 and sim.termination == "success"
 
 
-def test_a_tipped_or_held_beaker_does_not_count_as_placed(sim):
-    sim.reset(2)
-    mat = sim.data.xpos[sim.task.mat][:2].copy()
-    adr = sim.task.qadr
-    sim.data.qpos[adr: adr + 7] = [*mat, 0.03, np.cos(0.75), np.sin(0.75), 0, 0]  # lying on its side
-    mujoco.mj_forward(sim.model, sim.data)
-    assert not sim.task.on_mat(sim)
+def test_a_beaker_the_drawer_tipped_spills_and_loses_the_opening(sim):
+    """Tipped past the spill tilt before the hand ever touched it: the drawer's lurch spilled it."""
+    sim.reset(3)
+    sim.task._catch(sim, False)
+    _set_drawer(sim, TRAVEL)
+    front = sim.task.front(sim)
+    tilt = 0.5 * (sim.task.p.spill_tilt + 0.1)
+    _put_beaker(sim, [front[0], front[1] + 0.1], z=FLOOR_Z + BEAKER_HALF, quat=(np.cos(tilt), np.sin(tilt), 0, 0))
+    sim.step(sim.proprio)
+    assert sim.termination == "failure" and "spilled" in sim.reason
+    assert sim.status.credit == 0.0 and not sim.status.rubric["opened"]
 
 
-def test_the_closed_drawer_hides_the_beaker_from_the_cameras(sim):
+# ---- the hidden properties and what the cameras show -------------------------------------------
+def test_the_beaker_in_the_black_drawer_shows_to_no_camera_open_or_shut(sim):
     sim.reset(3)
     renderer = MultiViewRenderer(sim.model, 64)
     try:
-        shown = renderer.render(sim.data)
-        xy = sim.data.xpos[sim.task.beaker][:2].copy()
-        _put_beaker(sim, xy, z=-5.0)  # out of the scene, under the floor
-        gone = renderer.render(sim.data)
-        for view in shown:
-            assert np.array_equal(shown[view], gone[view])  # removing it changes no pixel: occluded
-        _set_drawer(sim, TRAVEL)
-        _put_beaker(sim, xy - [0.0, TRAVEL], z=0.008 + BEAKER_HALF)
-        out = renderer.render(sim.data)
-        _put_beaker(sim, xy, z=-5.0)
-        assert not np.array_equal(out["side"], renderer.render(sim.data)["side"])  # open: it shows
+        for opening in (0.0, TRAVEL):
+            _set_drawer(sim, opening)
+            front = sim.task.front(sim)
+            views = []
+            for depth in (0.08, 0.14):
+                _put_beaker(sim, [front[0], front[1] + depth], z=FLOOR_Z + BEAKER_HALF)
+                views.append(renderer.render(sim.data))
+            _put_beaker(sim, [front[0], front[1] + 0.1], z=-5.0)  # out of the scene, under the floor
+            views.append(renderer.render(sim.data))
+            for v in views[0]:
+                assert all(np.array_equal(views[0][v], other[v]) for other in views[1:])
+        mat = sim.data.xpos[sim.task.mat][:2].copy()
+        _put_beaker(sim, mat)
+        on_table = renderer.render(sim.data)
+        assert any(not np.array_equal(on_table[v], views[-1][v]) for v in on_table)  # out of it, it shows
     finally:
         renderer.close()
 
 
-def test_randomization_is_seeded_and_hidden_inside(sim):
-    seen = []
-    for seed in range(5):
-        sim.reset(seed)
-        t = sim.task
-        assert FRICTIONLOSS[0] <= sim.model.dof_frictionloss[t.dof] <= FRICTIONLOSS[1]
-        assert MASS_RANGE[0] <= sim.model.body_mass[t.beaker] <= MASS_RANGE[1]
-        b, cab = sim.data.xpos[t.beaker], sim.data.xpos[t.cabinet]
-        assert b[1] > cab[1] + 0.05  # inside the cabinet
-        seen.append((round(float(sim.model.dof_frictionloss[t.dof]), 4), *np.round(b[:2], 4)))
-    assert len(set(seen)) == 5
+def test_hidden_properties_come_from_the_hidden_seed_alone(sim):
+    sim.reset(4)
+    a, cabinet_a = dict(sim.task.hidden), sim.data.xpos[sim.task.cabinet].copy()
+    sim.reset(4, {"hidden_seed": 11})
+    b, cabinet_b = dict(sim.task.hidden), sim.data.xpos[sim.task.cabinet].copy()
+    assert np.array_equal(cabinet_a, cabinet_b)  # what a camera sees is the same
+    assert all(a[k] != b[k] for k in a)
+    p = sim.task.p
+    for h in (a, b):
+        assert p.stiction[0] <= h["stiction"] <= p.stiction[1] and p.sliding[0] <= h["sliding"] <= p.sliding[1]
+        assert p.beaker_depth[0] <= h["beaker_depth"] <= p.beaker_depth[1]
+
+
+def test_setting_params_are_validated():
+    with pytest.raises(ValueError, match="stiction"):
+        CabinetRetrieval(setting_params={"stiction": (-1.0, 5.0)})
+    with pytest.raises(ValueError, match="beaker_depth"):
+        CabinetRetrieval(setting_params={"beaker_depth": (0.02, 0.1)})  # the pinch does not fit
 
 
 def test_reset_and_steps_are_deterministic_by_seed(sim):
@@ -112,31 +141,109 @@ def test_reset_and_steps_are_deterministic_by_seed(sim):
     assert np.array_equal(runs[0][0], runs[1][0]) and np.array_equal(runs[0][1], runs[1][1])
 
 
-def test_the_expert_opens_the_drawer_and_places_the_beaker(sim):
+# ---- the drawer's physics ----------------------------------------------------------------------
+def test_the_catch_holds_below_the_breakaway_force_and_lets_go_above_it(sim):
+    sim.reset(5, {"setting_params": {"stiction": 15.0, "sliding": 3.0}})
+    _put_beaker(sim, sim.data.xpos[sim.task.mat][:2] + [0.1, 0.0])  # out of the drawer: it cannot spill
+    dof = sim.task.dof
+    sim.data.qfrc_applied[dof] = 12.0  # pulling it open, below the breakaway
+    for _ in range(50):
+        sim.step(sim.proprio)
+    assert sim.task.opening(sim) < 0.001
+    sim.data.qfrc_applied[dof] = 18.0
+    for _ in range(5):
+        sim.step(sim.proprio)
+    assert sim.task.opening(sim) > 0.01  # it broke free
+    sim.data.qfrc_applied[dof] = 2.0  # below the sliding friction: it stops
+    for _ in range(50):
+        sim.step(sim.proprio)
+    stopped = sim.task.opening(sim)
+    for _ in range(10):
+        sim.step(sim.proprio)
+    assert abs(sim.task.opening(sim) - stopped) < 1e-4
+    sim.data.qfrc_applied[dof] = 0.0
+
+
+# ---- the window: a fixed pull fails both ways, the expert's felt pull opens it -----------------
+def test_a_fixed_pull_below_the_breakaway_never_opens_the_drawer(sim):
+    sim.reset(0)  # stiction 22.9 N
+    _run_expert(sim, blind=12.0, max_steps=400)
+    assert sim.termination is None and sim.task.opening(sim) < 0.002
+
+
+def test_a_fixed_pull_that_breaks_the_drawer_free_slams_it_and_spills_the_beaker(sim):
+    sim.reset(3)  # stiction 10.2 N
+    _run_expert(sim, blind=12.0, max_steps=600)
+    assert sim.termination == "failure" and "lurched" in sim.reason and sim.status.credit == 0.0
+
+
+def test_the_expert_pulls_up_to_the_hidden_breakaway_then_eases_off(sim):
+    """The hidden stiction sets the peak pull the pads feel; after the give the drawer glides."""
+    peaks = {}
+    for stiction in (10.0, 25.0):
+        sim.reset(6, {"setting_params": {"stiction": stiction}})
+        peak, fastest, tilt = 0.0, 0.0, 0.0
+        while sim.task.opening(sim) < OPENED * TRAVEL and sim.termination is None:
+            sim.step(sim.expert_action())
+            if sim.task.handle_held(sim):
+                if sim.task.opening(sim) < 0.002:
+                    peak = max(peak, sim.task.pull_felt(sim))
+                fastest = max(fastest, float(sim.data.qvel[sim.task.dof]))
+                tilt = max(tilt, sim.task.tilt(sim))
+        peaks[stiction] = peak
+        assert sim.termination is None and fastest < 0.4 and tilt < sim.task.p.spill_tilt
+    assert peaks[10.0] == pytest.approx(10.0, abs=4.0) and peaks[25.0] == pytest.approx(25.0, abs=4.0)
+
+
+# ---- the beaker: found by touch ----------------------------------------------------------------
+def test_the_pads_find_a_beaker_that_the_blind_grasp_at_its_mean_place_misses(sim):
+    """The blind expert takes the beaker where it stands on average (mid-range depth): one that
+    stands away from there is missed; the full expert sweeps its pads until they touch it."""
+    for depth in (0.085, 0.135):
+        _open_with_beaker_at(sim, 7, depth)
+        _run_expert(sim, max_steps=1500)
+        assert sim.termination == "success"
+        _open_with_beaker_at(sim, 7, depth)
+        _run_expert(sim, blind=15.0, max_steps=700)
+        assert sim.termination != "success" and not sim.task.on_mat(sim)
+    _open_with_beaker_at(sim, 7, float(np.mean(sim.task.p.beaker_depth)))
+    _run_expert(sim, blind=15.0, max_steps=1500)
+    assert sim.termination == "success"  # at its mean place, the blind grasp works
+
+
+def test_the_expert_opens_the_drawer_and_places_the_beaker_on_the_pads(sim):
     sim.reset(5)
-    felt = 0.0
+    t = sim.task
+    handle, beaker, thumb = [], [], []
     while sim.termination is None:
         sim.step(sim.expert_action())
-        if sim.task.opening(sim) < 0.05:
-            felt = max(felt, float(sim.tactile[1:, :, 2].sum()))
+        total = sim.contact_force(t.hand_geom, t.handle_geom)
+        if t.handle_held(sim) and total > 1.0:
+            handle.append(sim.contact_force(t.pad_geom, t.handle_geom) / total)
+        total = sim.contact_force(t.hand_geom, t.beaker_geom)
+        if t.holding(sim, None) and total > 1.0:
+            beaker.append(sim.contact_force(t.pad_geom, t.beaker_geom) / total)
+            thumb.append(sim.contact_force(t.pad_geom[0], t.beaker_geom) / total)
     assert sim.termination == "success" and sim.status.credit == 1.0
-    assert felt > 1.0  # the handle grip was felt on the finger pads (N)
-    assert sim.time < 40.0
+    assert sim.time < 30.0
+    assert np.mean(handle) > 0.9  # the hook pulls on the fingertip pads, not the palm
+    assert np.mean(beaker) > 0.7 and np.mean(thumb) > 0.3  # a pinch: pads and thumb pad
 
 
 def test_the_expert_reopens_a_drawer_pushed_shut(sim):
-    """Closed loop: the drawer is slammed shut while the hand is on its way to the beaker."""
+    """Closed loop: the drawer is slammed shut (the beaker rides in with it, the catch holds it
+    again) while the hand is on its way to the beaker."""
     sim.reset(6)
     _run_expert(sim, until=lambda s: s.status.rubric.get("opened") and not s.task.handle_held(s))
     _run_expert(sim, max_steps=sim.steps + 20)
     adr = sim.task.qadr
-    q_beaker = sim.data.qpos[adr: adr + 7].copy()
     opening = sim.task.opening(sim)
     sim.data.qpos[sim.task.dq_adr] = 0.0
-    sim.data.qpos[adr + 1] += opening  # the beaker rides back in with its drawer
+    sim.data.qpos[adr + 1] += opening
     sim.data.qvel[:] = 0.0
     mujoco.mj_forward(sim.model, sim.data)
-    assert not np.array_equal(q_beaker, sim.data.qpos[adr: adr + 7])
+    sim.step(sim.proprio)
+    assert sim.data.eq_active[sim.task.catch] == 1  # caught again
     _run_expert(sim)
     assert sim.termination == "success" and sim.status.credit == 1.0
 
@@ -159,6 +266,7 @@ def test_the_expert_leaves_a_start_above_the_cabinet_without_hitting_it(sim):
     assert hits == 0  # it rose clear of the carcass before moving on
 
 
+# ---- over 20 seeds -----------------------------------------------------------------------------
 @pytest.mark.slow
 def test_expert_scores_at_least_095_over_20_seeds():
     s = TactileHandSim("CabinetRetrieval")
@@ -169,3 +277,30 @@ def test_expert_scores_at_least_095_over_20_seeds():
         scores.append(s.status.credit)
     print(f"CabinetRetrieval expert mean score over 20 seeds: {np.mean(scores):.3f}")
     assert np.mean(scores) >= 0.95
+
+
+@pytest.mark.slow
+def test_the_expert_succeeds_under_execution_noise_on_most_seeds():
+    """30 % of the commands perturbed (arm N(0, 0.01) rad, hand N(0, 0.1) rad)."""
+    s = TactileHandSim("CabinetRetrieval")
+    wins = 0
+    for seed in range(10):
+        rng = np.random.default_rng(1000 + seed)
+        s.reset(seed)
+        while s.termination is None:
+            a = s.expert_action().astype(np.float64)
+            if rng.random() < 0.3:
+                a[:6] += rng.normal(0.0, 0.01, 6)
+                a[6:] += rng.normal(0.0, 0.1, 12)
+            s.step(a)
+        wins += s.termination == "success"
+    assert wins >= 8
+
+
+@pytest.mark.slow
+def test_touch_audit_over_20_seeds():
+    from retouch_rl.envs.touch_audit import audit
+
+    row = audit("CabinetRetrieval", "standard", seeds=range(20))
+    print(row.to_json())
+    assert all(row.passed().values()), row.passed()
