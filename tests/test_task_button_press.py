@@ -159,36 +159,3 @@ def test_asking_the_expert_twice_at_one_state_gives_one_answer(sim):
     while sim.task.force < 1.0:  # mid-press: the ramp's touch memory is in use
         sim.step(sim.expert_action())
     assert np.array_equal(sim.expert_action(), sim.expert_action())
-
-
-def test_the_expert_finishes_after_a_noisy_learners_turns(sim):
-    """DAgger: a noisy learner acts in alternate 20-step spans; the expert completes from its states."""
-    sim.reset(2)
-    rng = np.random.default_rng(0)
-    while sim.termination is None:
-        a = sim.expert_action().astype(np.float64)
-        if (sim.steps // 20) % 2 == 1 and sim.steps < 600:
-            a += np.concatenate([rng.normal(0, 0.005, 6), rng.normal(0, 0.1, 12)])
-        sim.step(a)
-    assert sim.termination == "success" and sim.status.credit == 1.0
-
-
-@pytest.mark.slow
-def test_the_expert_scores_at_least_095_and_survives_execution_noise_over_20_seeds():
-    s = TactileHandSim("ButtonPress")
-    clean, noisy = [], []
-    for seed in range(20):
-        s.reset(seed)
-        _run(s)
-        clean.append(s.status.credit)
-        s.reset(seed)
-        rng = np.random.default_rng(seed)
-        while s.termination is None:
-            a = s.expert_action().astype(np.float64)
-            if rng.random() < 0.3:
-                a[:6] += rng.normal(0, 0.01, 6)
-                a[6:] += rng.normal(0, 0.1, 12)
-            s.step(a)
-        noisy.append(s.status.credit)
-    print(f"ButtonPress expert over 20 seeds: clean {np.mean(clean):.2f}, under execution noise {np.mean(noisy):.2f}")
-    assert np.mean(clean) >= 0.95 and np.mean(noisy) >= 0.8

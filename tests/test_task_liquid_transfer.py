@@ -1,10 +1,14 @@
-"""Liquid Transfer: the rubric on hand-made states, the liquid model, lighting, and the expert."""
+"""Liquid Transfer: the bulb's mechanics, the liquid it moves, the rubric, the experts and the lights."""
+import mujoco
 import numpy as np
 import pytest
 
 from retouch_rl.envs.render import MultiViewRenderer
 from retouch_rl.envs.sim import TactileHandSim
-from retouch_rl.envs.tasks.liquid_transfer import CAPACITY, LEVEL_RANGE, MASS_RANGE, SQUEEZE_RANGE
+from retouch_rl.envs.task import BlindfoldError
+from retouch_rl.envs.touch_audit import vision_probe
+
+SOFT, STIFF = 400.0, 2500.0  # N/m, bulbs near the ends of the hidden range
 
 
 @pytest.fixture(scope="module")
@@ -12,111 +16,208 @@ def sim():
     return TactileHandSim("LiquidTransfer")
 
 
-def _run_expert(sim, until=lambda s: False, max_steps=None):
-    while sim.termination is None and not until(sim) and (max_steps is None or sim.steps < max_steps):
-        sim.step(sim.expert_action())
+def _run(sim, blind=None, until=lambda s: False):
+    while sim.termination is None and not until(sim):
+        sim.step(sim.expert_action(blind))
+
+
+def _press_cheeks(sim, force, steps=150):
+    """Push both cheeks inward with ``force`` N each (no hand) and let them settle."""
+    sim.data.qfrc_applied[:] = 0.0
+    sim.data.qfrc_applied[sim.task.cheek_dof] = force
+    for _ in range(steps):
+        mujoco.mj_step(sim.model, sim.data)
+    sim.data.qfrc_applied[:] = 0.0
+    return sim.task.travel(sim)
+
+
+def _place_tip(sim, xyz):
+    """Teleport the dropper, upright, so that its tip is at ``xyz``."""
+    t = sim.task
+    offset = sim.data.xpos[t.body] - t.tip_pos(sim)
+    sim.data.qpos[t.qadr: t.qadr + 7] = [*(np.asarray(xyz) + offset), 1, 0, 0, 0]
+    mujoco.mj_forward(sim.model, sim.data)
+
+
+def _set_travel(sim, per_cheek):
+    sim.data.qpos[sim.task.cheek_qadr] = per_cheek
+    mujoco.mj_forward(sim.model, sim.data)
 
 
 def test_the_dropper_in_its_holder_scores_zero(sim):
     sim.reset(0)
     for _ in range(10):
         sim.step(sim.proprio)
-    assert sim.status.credit == 0.0 and sim.task.volume == 0.0 and not sim.status.success
+    assert sim.status.credit == 0.0 and sim.task.volume == 0.0 and sim.task.travel(sim) == 0.0
 
 
-def test_rubric_credits_grasp_aspirate_and_dispense(sim):
+@pytest.mark.parametrize("k", [SOFT, STIFF])
+def test_the_bulb_gives_at_its_preload_then_travels_by_its_hidden_stiffness(k):
+    s = TactileHandSim("LiquidTransfer", setting_params={"bulb_stiffness": k})
+    s.reset(0)
+    give = s.task.p.bulb_give
+    assert _press_cheeks(s, 0.8 * give) < 1e-5  # below the give the cheeks stay on their stops
+    travel = _press_cheeks(s, give + 1.0, steps=int(6 * 300 / k / 0.002) + 100)
+    assert travel / 2 == pytest.approx(1.0 / k, rel=0.05)
+
+
+def test_a_release_under_the_surface_draws_what_the_squeeze_pushed_out(sim):
     sim.reset(1)
-    task = sim.task
-    _run_expert(sim, until=lambda s: s.status.rubric.get("grasped"))
-    assert sim.status.credit == pytest.approx(0.3) and task.volume == 0.0
-    task.volume = 0.4 * CAPACITY  # not enough to count as aspirated
-    assert task.evaluate(sim).credit == pytest.approx(0.3)
-    task.volume = 0.6 * CAPACITY
-    assert task.evaluate(sim).credit == pytest.approx(0.6)
-    task.volume, task.dispensed = 0.0, 0.3 * CAPACITY  # credit once earned stays; 0.3 ml is too little
-    status = task.evaluate(sim)
-    assert status.credit == pytest.approx(0.6) and not status.success
-    task.dispensed = 0.6 * CAPACITY
-    status = task.evaluate(sim)
-    assert status.credit == pytest.approx(1.0) and status.success
+    t, p = sim.task, sim.task.p
+    source, beaker = sim.data.xpos[t.source].copy(), sim.data.xpos[t.beaker].copy()
+    _place_tip(sim, [source[0], source[1], t.level - 0.01])
+    _set_travel(sim, 0.002)
+    t._flow(sim)  # squeezed with an empty tube: air bubbles out
+    assert t.volume == 0.0
+    _set_travel(sim, 0.0)
+    t._flow(sim)  # released under the surface: liquid rises into the tube
+    assert t.volume == pytest.approx(p.ml_per_m * 0.004)
+    _set_travel(sim, 0.002)
+    _set_travel(sim, 0.0)
+    t._flow(sim)
+    _set_travel(sim, 0.002)
+    t._flow(sim)  # a second squeeze under the surface pushes the drawn liquid out first
+    _set_travel(sim, 0.0)
+    t._flow(sim)
+    assert t.volume == pytest.approx(p.ml_per_m * 0.004)  # no more than the stroke: pumping does not help
+    _place_tip(sim, [source[0], source[1] - 0.15, 0.2])  # in the air: a release draws nothing...
+    _set_travel(sim, 0.0005)
+    t._flow(sim)  # ...and a squeeze spills
+    assert t.spilled == pytest.approx(p.ml_per_m * 0.001) and t.volume == pytest.approx(p.ml_per_m * 0.003)
+    _place_tip(sim, [beaker[0], beaker[1], 0.06])
+    _set_travel(sim, 0.003)
+    t._flow(sim)
+    assert t.dispensed == pytest.approx(p.ml_per_m * 0.003) and t.volume == pytest.approx(0.0, abs=1e-12)
 
 
-def test_a_squeeze_aspirates_only_below_the_surface_and_spills_elsewhere(sim):
+def test_the_rubric_credits_aspiration_and_dispensing_and_fails_on_flooding_spilling_or_a_short_dose(sim):
     sim.reset(2)
-    task = sim.task
-    _run_expert(sim, until=lambda s: s.task.volume > 0)  # the first squeeze inside the source
-    assert task.submerged(sim) and task.squeezed(sim)
-    assert task.volume == pytest.approx(2.5 * sim.cfg.control_dt)
-    _run_expert(sim, until=lambda s: s.task.tip_pos(s)[2] > 0.1)  # carried up, on the way to the beaker
-    assert task.volume == pytest.approx(CAPACITY) and task.spilled == 0.0  # released before leaving
-    # Squeeze in mid-air, the arm held still: the liquid is lost, not dispensed.
-    for _ in range(40):
-        a = sim.proprio.copy()
-        a[10:] = 1.5
-        sim.step(a)
-    assert task.spilled > 0.5 and task.dispensed == 0.0
+    t, p = sim.task, sim.task.p
+    t.volume = 0.9 * p.dose
+    assert t.evaluate(sim).credit == 0.0  # not a dose
+    t.volume = p.dose + 0.05
+    _set_travel(sim, 0.001)
+    t._travel = t.travel(sim)
+    assert t.evaluate(sim).credit == 0.0  # a dose, but the bulb is still squeezed: the fill is not over
+    _set_travel(sim, 0.0)
+    t._travel = 0.0
+    status = t.evaluate(sim)
+    assert status.credit == pytest.approx(0.3) and status.rubric["aspirated"]
+    t.dispensed = p.dose
+    status = t.evaluate(sim)
+    assert status.credit == pytest.approx(0.7) and status.success  # no grasp credit: never lifted
+    sim.reset(2)
+    t.volume = p.capacity + 0.01
+    status = t.evaluate(sim)
+    assert status.failure and "into the bulb" in status.failure and not status.rubric["aspirated"]
+    sim.reset(2)
+    t.spilled = p.spill_limit + 0.01
+    assert "spilled" in t.evaluate(sim).failure
+    sim.reset(2)
+    t.dispensed, t.volume = 0.5 * p.dose, 0.0
+    assert "short dose" in t.evaluate(sim).failure
 
 
-def test_randomization_is_seeded_and_within_ranges(sim):
-    seen = []
+def test_the_stiffness_is_hidden_and_drawn_apart_from_what_the_cameras_see(sim):
+    sim.reset(3)
+    t = sim.task
+    seen = (sim.model.body_pos[[t.holder, t.source, t.beaker]].copy(), t.level, sim.model.body_mass[t.body])
+    k = t.hidden["bulb_stiffness"]
+    sim.reset(3, {"hidden_seed": 11})
+    assert np.array_equal(sim.model.body_pos[[t.holder, t.source, t.beaker]], seen[0])
+    assert (t.level, sim.model.body_mass[t.body]) == seen[1:]
+    assert t.hidden["bulb_stiffness"] != k
+    lo, hi = t.p.bulb_stiffness
     for seed in range(5):
         sim.reset(seed)
-        t = sim.task
-        assert SQUEEZE_RANGE[0] <= t.squeeze_n <= SQUEEZE_RANGE[1]
-        assert LEVEL_RANGE[0] <= t.level <= LEVEL_RANGE[1]
-        assert MASS_RANGE[0] <= sim.model.body_mass[t.body] <= MASS_RANGE[1]
-        seen.append((round(t.squeeze_n, 3), *np.round(sim.data.xpos[t.body][:2], 4)))
-    assert len(set(seen)) == 5
+        assert lo <= t.hidden["bulb_stiffness"] <= hi
+        assert sim.model.jnt_stiffness[t.cheek_joints[0]] == pytest.approx(t.hidden["bulb_stiffness"])
+    with sim.blindfold(), pytest.raises(BlindfoldError):
+        sim.task.hidden
 
 
-def test_reset_and_steps_are_deterministic_by_seed(sim):
-    runs = []
-    for _ in range(2):
-        sim.reset(3)
-        _run_expert(sim, max_steps=30)
-        runs.append((sim.task.squeeze_n, sim.data.qpos.copy(), sim.tactile.copy()))
-    assert runs[0][0] == runs[1][0]
-    assert np.array_equal(runs[0][1], runs[1][1]) and np.array_equal(runs[0][2], runs[1][2])
+def test_setting_params_are_checked():
+    with pytest.raises(ValueError, match="bulb_stiffness"):
+        TactileHandSim("LiquidTransfer", setting_params={"bulb_stiffness": (5.0, 100.0)})
+    with pytest.raises(ValueError, match="unknown setting_params"):
+        TactileHandSim("LiquidTransfer", setting_params={"bulb_colour": 1.0})
 
 
-def test_the_expert_transfers_the_liquid(sim):
-    sim.reset(4)
-    _run_expert(sim)
-    assert sim.termination == "success" and sim.status.credit == pytest.approx(1.0)
-    assert sim.task.dispensed >= 0.5 * CAPACITY and sim.task.spilled == 0.0
-    assert sim.time < 30.0
+def test_the_full_expert_feels_the_stiffness_and_transfers_a_dose_held_by_the_pads():
+    squeezes = {}
+    for k in (SOFT, STIFF):
+        s = TactileHandSim("LiquidTransfer", setting_params={"bulb_stiffness": k})
+        s.reset(4)
+        t = s.task
+        shares, thumb = [], []
+        while s.termination is None:
+            s.step(s.expert_action())
+            if t.grasped(s) and t.phase == "to_source":
+                hand = s.contact_force(t.hand_geom, t.drop_geom)
+                shares.append(s.contact_force(t.pad_geom, t.drop_geom) / max(hand, 1e-9))
+                thumb.append(s.pad_forces()[0, 2])
+            if t.phase == "dip":
+                squeezes.setdefault(k, t._squeezed_at)
+        assert s.termination == "success" and s.status.credit == pytest.approx(1.0)
+        assert t.spilled < 0.02 and s.time < 40.0
+        assert np.mean(shares) > 0.9 and np.mean(thumb) > 1.0  # the pads carry the hold, the thumb opposed
+    # The squeeze it felt its way to lies past the give by about the stiffness times a fill's travel
+    # (the pinch's friction on the leaning faces stiffens the bulb a little).
+    give, x = t.p.bulb_give, 0.5 * 0.54 / t.p.ml_per_m
+    for k, squeeze in squeezes.items():
+        assert give + 0.7 * k * x < squeeze < give + 1.5 * k * x
+    assert squeezes[STIFF] - squeezes[SOFT] > 0.7 * (STIFF - SOFT) * x
 
 
-def test_lighting_changes_during_the_episode_and_standard_lights_stay():
-    s = TactileHandSim("LiquidTransfer", setting="lighting")
-    s.reset(0)
-    lamps = s.task.lamps
-    before = s.model.light_diffuse[lamps].copy()
+def test_overshooting_floods_the_bulb_and_undershooting_spoils_the_dose():
+    """The force-blind expert at a squeeze that suits a middling bulb: too hard for a soft one,
+    too light for a stiff one."""
+    soft = TactileHandSim("LiquidTransfer", setting_params={"bulb_stiffness": SOFT})
+    soft.reset(5)
+    _run(soft, blind=8.0)
+    assert soft.termination == "failure" and "into the bulb" in soft.reason
+    assert soft.status.credit == pytest.approx(0.3)
+    stiff = TactileHandSim("LiquidTransfer", setting_params={"bulb_stiffness": STIFF})
+    stiff.reset(5)
+    _run(stiff, blind=5.0)
+    assert stiff.termination == "failure" and "short dose" in stiff.reason
+    assert stiff.status.credit == pytest.approx(0.3)
+
+
+def test_the_full_expert_reads_touch_and_the_blind_one_does_not(sim):
+    sim.reset(6)
+    for _ in range(5):
+        sim.step(sim.expert_action(6.0))  # the force-blind expert runs blindfolded
+    with sim.blindfold(), pytest.raises(BlindfoldError):
+        sim.task.expert(sim)  # the full one reads the pads
+
+
+def test_the_vision_probe_sees_no_stiffness():
+    assert vision_probe("LiquidTransfer", "standard", 0, image_size=48) == (0, 0)
+
+
+def test_lighting_moves_lights_and_shade_and_casts_shadows_while_standard_stays_put():
+    lit = TactileHandSim("LiquidTransfer", setting="lighting")
+    lit.reset(0)
+    t, m = lit.task, lit.model
+    assert m.vis.quality.shadowsize == 512 and m.light_castshadow[m.light("pattern_lamp").id]
+    before = (m.light_diffuse[t.lamps].copy(), lit.data.mocap_pos[t.shade].copy())
     for _ in range(50):
-        s.step(s.expert_action())
-    assert np.abs(s.model.light_diffuse[lamps] - before).max() > 0.02
+        lit.step(lit.proprio)
+    assert np.abs(m.light_diffuse[t.lamps] - before[0]).max() > 0.02
+    assert np.linalg.norm(lit.data.mocap_pos[t.shade] - before[1]) > 0.01
     std = TactileHandSim("LiquidTransfer")
     std.reset(0)
-    before = std.model.light_diffuse[std.task.lamps].copy()
+    ms = std.model
+    assert ms.vis.quality.shadowsize == 0 and not ms.light_castshadow.any() and ms.nmocap == 0
+    before = ms.light_diffuse[std.task.lamps].copy()
     for _ in range(50):
-        std.step(std.expert_action())
-    assert np.array_equal(std.model.light_diffuse[std.task.lamps], before)
-
-
-def test_the_expert_refills_a_dropper_that_lost_its_liquid(sim):
-    """Closed loop: liquid vanishes mid-carry (as after a stray squeeze); the expert goes back."""
-    sim.reset(5)
-    task = sim.task
-    _run_expert(sim, until=lambda s: s.task.volume >= CAPACITY and s.task.tip_pos(s)[2] > 0.1)
-    task.volume = 0.2 * CAPACITY
-    _run_expert(sim, until=lambda s: s.task.submerged(s))
-    assert task.dispensed == 0.0  # it went back to the source, not on to the beaker
-    _run_expert(sim)
-    assert sim.termination == "success" and sim.status.credit == pytest.approx(1.0)
+        std.step(std.proprio)
+    assert np.array_equal(ms.light_diffuse[std.task.lamps], before)
 
 
 def test_dynamic_lights_change_the_images_of_a_still_scene():
-    def frames(setting):
+    def change(setting):
         s = TactileHandSim("LiquidTransfer", setting=setting)
         s.reset(1)
         r = MultiViewRenderer(s.model, 48, views=("front",))
@@ -128,22 +229,9 @@ def test_dynamic_lights_change_the_images_of_a_still_scene():
         finally:
             r.close()
 
-    assert frames("lighting") > 5.0 * max(frames("standard"), 0.2)
+    assert change("lighting") > 5.0 * max(change("standard"), 0.2)
 
 
 def test_lighting_is_only_a_liquid_transfer_setting():
     with pytest.raises(ValueError, match="valid settings"):
         TactileHandSim("ButtonPress", setting="lighting")
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("setting,threshold", [("standard", 0.95), ("lighting", 0.9)])
-def test_expert_mean_score_over_20_seeds(setting, threshold):
-    s = TactileHandSim("LiquidTransfer", setting=setting)
-    scores = []
-    for seed in range(20):
-        s.reset(seed)
-        _run_expert(s)
-        scores.append(s.status.credit)
-    print(f"LiquidTransfer/{setting} expert mean score over 20 seeds: {np.mean(scores):.3f}")
-    assert np.mean(scores) >= threshold

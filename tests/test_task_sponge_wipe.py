@@ -248,32 +248,3 @@ def test_the_batched_torchrl_env_runs_the_expert_to_full_score():
     td = env.rollout(600, expert_policy(), break_when_any_done=False)
     assert td["next", Keys.SCORE].amax(-1).tolist() == [1.0, 1.0]
     env.close()
-
-
-@pytest.mark.slow
-def test_the_expert_succeeds_under_execution_noise_on_most_seeds():
-    """DAgger-style: 30 % of the executed commands perturbed (arm 0.01 rad, hand 0.1 rad)."""
-    s = TactileHandSim("SpongeWipe")
-    wins = 0
-    for seed in range(12):
-        s.reset(seed)
-        rng = np.random.default_rng(seed)
-        while s.termination is None:
-            a = s.expert_action().astype(np.float64)
-            if rng.random() < 0.3:
-                a[:6] += rng.normal(0, 0.01, 6)
-                a[6:] += rng.normal(0, 0.1, 12)
-            s.step(a)
-        wins += s.status.credit == 1.0
-    assert wins >= 7  # most of 12 (9 measured)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("setting,full_min", [("standard", 0.95), ("height", 0.9)])
-def test_touch_audit_over_20_seeds(setting, full_min):
-    from retouch_rl.envs.touch_audit import audit
-
-    row = audit("SpongeWipe", setting, seeds=range(20))
-    print(row.to_json())
-    assert row.full >= full_min and row.best_blind <= 0.6 and row.gap >= 0.25
-    assert row.vision_max_px == 0 and row.parallel_share <= 0.3

@@ -23,7 +23,7 @@ def test_shear_counts_flag_a_rank_one_pad_and_pass_a_sheared_one():
 
 
 def test_the_cli_audits_two_tasks_on_three_seeds(tmp_path):
-    assert cli(["touch-audit", "tasks=ButtonPress,CobGrasp", "settings=standard", "seeds=3", "workers=1",
+    assert cli(["touch-audit", "tasks=[ButtonPress,CobGrasp]", "settings=standard", "seeds=3", "workers=1",
                 f"out_dir={tmp_path}", "progress=false"]) == 0
     rows = json.loads((tmp_path / "touch_audit.json").read_text())
     assert [r["task"] for r in rows] == ["ButtonPress", "CobGrasp"]
@@ -51,5 +51,5 @@ def test_touch_decides_the_outcome_over_20_seeds(task, setting):
     full_min = THRESHOLDS["full_min"] if setting == "standard" else 0.9
     assert row.full >= full_min
     assert row.best_blind <= row.full - THRESHOLDS["gap_min"]
-    assert row.vision_max_px == 0
+    assert row.vision_max_px <= THRESHOLDS["vision_max_px"]
     assert row.parallel_share <= THRESHOLDS["parallel_max"]

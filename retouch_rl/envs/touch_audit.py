@@ -9,13 +9,16 @@ Per task and setting, over the same seeds:
   travel parameter (``Task.blind``) fixed at each of at least 8 values; the best value counts;
 - **vision probe**: two episodes that differ only in their hidden properties (same seed, another
   ``hidden_seed``), driven by the same commands and rendered at the same instants (the reset and
-  the first touch); the largest pixel difference over the three views;
+  the first touch); the largest pixel difference over the three views (0-255 per channel);
 - **shear field**: over the full expert's contact frames, the share of loaded pads whose taxel
   vectors are all parallel to the pad's resultant (cosine > 0.9999), which a rank-one taxel
   model would give every time.
 
 A task passes when the full expert scores >= 0.95, the best force-blind expert <= 0.6 and at
-least 0.25 below the full one, the probe's pixels agree, and the shear share is <= 0.3.
+least 0.25 below the full one, the probe's pixels agree to within ``vision_max_px`` grey levels,
+and the shear share is <= 0.3. The probe's tolerance is two levels, not zero, because a free
+object takes the first touch's push by its mass: a lighter bottle moves some 20 micrometres more,
+which shifts a grey level or two on a few edge pixels (far below a camera's noise).
 """
 from __future__ import annotations
 
@@ -26,7 +29,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 PARALLEL_COS = 0.9999
-THRESHOLDS = {"full_min": 0.95, "blind_max": 0.6, "gap_min": 0.25, "parallel_max": 0.3}
+THRESHOLDS = {"full_min": 0.95, "blind_max": 0.6, "gap_min": 0.25, "parallel_max": 0.3, "vision_max_px": 2}
 
 
 @dataclass
@@ -76,7 +79,7 @@ class AuditRow:
             "shear": self.parallel_share is not None and self.parallel_share <= t["parallel_max"],
         }
         if vision:
-            out["vision"] = self.vision_max_px == 0
+            out["vision"] = self.vision_max_px is not None and self.vision_max_px <= t["vision_max_px"]
         return out
 
     def to_json(self, vision: bool = True) -> dict:

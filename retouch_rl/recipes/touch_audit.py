@@ -35,7 +35,8 @@ def markdown(rows: list[AuditRow], vision: bool = True) -> str:
     t = THRESHOLDS
     lines = [
         f"Touch audit over {len(rows[0].seeds)} seeds. Pass: full >= {t['full_min']}, best blind <= "
-        f"{t['blind_max']} and >= {t['gap_min']} below full, probe 0 px, parallel share <= {t['parallel_max']}.",
+        f"{t['blind_max']} and >= {t['gap_min']} below full, probe <= {t['vision_max_px']} grey levels, "
+        f"parallel share <= {t['parallel_max']}.",
         "",
         "| task | setting | full | best blind (value) | gap | probe max px (changed) | parallel share | pass |",
         "|---|---|---|---|---|---|---|---|",
