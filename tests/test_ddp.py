@@ -138,5 +138,6 @@ def test_torchrun_two_cpu_ranks_train_recipe(tmp_path):
     ckpt = torch.load(tmp_path / "run" / "checkpoints" / "final.pt", weights_only=True)
     spread = ckpt["history"]["ddp/weights_spread"]
     assert spread[:, 0].tolist() == [1.0, 2.0, 3.0] and spread[:, 1].abs().max() == 0.0
-    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["final.pt", "last.pt"]
+    written = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    assert written == ["best.pt", "final.pt", "last.pt"]  # rank 0's: best by eval/fae_mse
     assert ckpt["history"]["time/samples_per_s"].shape == (3, 2)  # rank 0 logged each step once

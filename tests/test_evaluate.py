@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from retouch_rl.collectors.evaluation import ScoreTable, resolve_settings, resolve_tasks
@@ -15,6 +16,15 @@ from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.recipes import diagnose_refinement as diag
 from retouch_rl.training.checkpoint import save_checkpoint
+from retouch_rl.training.validation import diagnose_batch, suffix_mse, validation_metrics
+
+CONFIGS = str(Path(__file__).resolve().parents[1] / "configs")
+
+
+def evaluate_cfg():
+    """configs/evaluate.yaml composed with its defaults (the sensor group), as the CLI does."""
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        return compose("evaluate")
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +55,7 @@ def test_suffix_mse_is_in_joint_units_over_the_suffix_and_joint_groups():
     chunk = truth.clone()
     chunk[:, :, :6] = 1.0  # arm off by 1 rad everywhere
     chunk[:, :8, 6:] = 5.0  # hand wrong only before offset 8: not part of the suffix
-    mse = diag.suffix_mse(chunk, truth, torch.ones(1, 16, dtype=torch.bool), offset=8)
+    mse = suffix_mse(chunk, truth, torch.ones(1, 16, dtype=torch.bool), offset=8)
     assert mse["arm"].item() == 1.0 and mse["hand"].item() == 0.0
     assert mse["all"].item() == pytest.approx(6 / 18)
 
@@ -73,13 +83,32 @@ def test_one_shot_keeps_the_offset_zero_latents_and_retouch_carries_the_prefix(t
 
     td = read_windows(ds, list(ds.split.ids("test"))[:2], [0, 0])
     with torch.no_grad():
-        out = diag.diagnose_batch(policy.eval(), td, torch.Generator().manual_seed(0), (4, 8))
-        again = diag.diagnose_batch(policy, td, torch.Generator().manual_seed(0), (4, 8))
+        out = diagnose_batch(policy.eval(), td, torch.Generator().manual_seed(0), (4, 8))
+        again = diagnose_batch(policy, td, torch.Generator().manual_seed(0), (4, 8))
     for o in (4, 8):
         for m in diag.METHODS:
             for k, v in out[o][m].items():
                 assert torch.equal(v, again[o][m][k])  # seeded: same numbers
     assert not torch.equal(out[8]["retouch"]["mse_all"], out[8]["one_shot"]["mse_all"])
+
+
+def test_validation_metrics_are_the_deployed_chunks_error_and_the_refined_latents_cosine(trained):
+    _, ds, policy = trained
+    from retouch_rl.data import read_windows
+    from retouch_rl.schema import HORIZON, STATE_DIM, Keys
+
+    td = read_windows(ds, list(ds.split.ids("test"))[:3], [0, 2, 4])
+    policy.eval()
+    metrics = validation_metrics(policy, [td], seed=5)
+    assert set(metrics) == {f"eval/{m}{at}" for m in ("fae_mse", "latent_cos") for at in ("", "@4", "@8", "@12")}
+    noise = torch.randn(3, HORIZON, STATE_DIM, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        chunk = policy.full_pass(td.clone(False).set(Keys.NOISE, noise)).get(Keys.CHUNK)
+    mask = td.get(Keys.ACTION_MASK).float()
+    err = (chunk - td.get(Keys.ACTION_CHUNK)).pow(2).mean(-1)
+    assert metrics["eval/fae_mse"] == pytest.approx(float(((err * mask).sum(-1) / mask.sum(-1)).mean()), rel=1e-5)
+    assert all(-1.0 <= metrics[f"eval/latent_cos{at}"] <= 1.0 for at in ("", "@4", "@8", "@12"))
+    assert validation_metrics(policy, [td], seed=5) == metrics  # fixed noise: comparable across steps
 
 
 def test_diagnostic_refuses_a_deployable_export(trained, tmp_path):
@@ -116,7 +145,7 @@ def test_score_table_has_tasks_as_columns_percent_and_macro_average(tmp_path):
 def test_evaluate_policy_expert_scores_rollouts_and_writes_table_and_video(tmp_path, capsys):
     from retouch_rl.recipes import evaluate
 
-    cfg = OmegaConf.load("configs/evaluate.yaml")
+    cfg = evaluate_cfg()
     cfg.policy, cfg.tasks, cfg.rollouts, cfg.videos, cfg.image_size = "expert", "ButtonPress", 2, 1, 32
     cfg.out_dir = str(tmp_path)
     evaluate.main(cfg)
@@ -134,7 +163,7 @@ def test_evaluate_rejects_a_variant_that_cannot_run_the_schedule(tmp_path):
 
     policy = ReTouchPolicy(PolicyConfig.preset("tiny", variant="no_future_tactile"))
     export = policy.export_deployable(tmp_path / "policy.safetensors")
-    cfg = OmegaConf.load("configs/evaluate.yaml")
+    cfg = evaluate_cfg()
     cfg.checkpoint, cfg.schedule, cfg.tasks, cfg.out_dir = str(export), "fixed_latents", "ButtonPress", str(tmp_path)
     with pytest.raises(ValueError, match="fixed_latents.*no_future_tactile"):
         evaluate.main(cfg)
@@ -147,7 +176,7 @@ def test_evaluate_a_checkpoint_under_two_schedules_repeats_by_seed(tmp_path):
     export = ReTouchPolicy(PolicyConfig.preset("tiny")).export_deployable(tmp_path / "policy.safetensors")
     means = {}
     for run, schedule in (("a", "blocking"), ("b", "blocking"), ("c", "nonblocking")):
-        cfg = OmegaConf.load("configs/evaluate.yaml")
+        cfg = evaluate_cfg()
         cfg.checkpoint, cfg.schedule, cfg.tasks, cfg.rollouts = str(export), schedule, "ButtonPress", 2
         cfg.image_size, cfg.videos, cfg.max_steps, cfg.out_dir = 32, 0, 30, str(tmp_path / run)
         evaluate.main(cfg)

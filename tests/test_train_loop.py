@@ -168,3 +168,13 @@ def test_precision_is_float32_on_cpu_and_bf16_is_refused_there():
 def test_checkpoint_cadence_must_align_with_logging():
     with pytest.raises(ValueError, match="multiple of log_every"):
         LoopConfig(total_steps=10, log_every=3, ckpt_every=4)
+
+
+def test_the_lowest_evaluation_of_best_metric_is_kept_as_best_pt(tmp_path):
+    trainer = make_trainer(tmp_path, total=12, ckpt_every=4)
+    scores = {3: 2.0, 6: 1.0, 9: 1.5, 12: 3.0}  # the best is step 6's
+    trainer.evaluate = lambda step: {"eval/fae_mse": scores[step]}
+    trainer.cfg.eval_every, trainer.cfg.best_metric = 3, "eval/fae_mse"
+    trainer.run()
+    best = torch.load(tmp_path / "checkpoints" / "best.pt", weights_only=True)
+    assert best["step"] == 6 and trainer.best_value() == 1.0

@@ -24,67 +24,23 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from omegaconf import DictConfig
 
 from retouch_rl.atomic import atomic_path, write_text_atomic
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.modules.policy import ReTouchPolicy
-from retouch_rl.schema import ARM_DOF, HORIZON, NUM_FINGERS, REFINE_OFFSETS, SEGMENT, STATE_DIM, Keys
+from retouch_rl.schema import HORIZON, REFINE_OFFSETS
+from retouch_rl.training.validation import diagnose_batch
 
 CONTACT_ONSET_N = 1.0  # [SPEC 8]
 METHODS = ("one_shot", "retouch")
 PHASES = ("pre_contact", "in_contact")
-JOINTS = {"all": slice(0, STATE_DIM), "arm": slice(0, ARM_DOF), "hand": slice(ARM_DOF, STATE_DIM)}
 
 
 def contact_onset(tactile: np.ndarray) -> int | None:
     """First frame of a ``(T, 5, 120, 3)`` episode where any taxel's force norm exceeds 1 N."""
     hit = np.nonzero(np.linalg.norm(np.asarray(tactile), axis=-1).max(axis=(1, 2)) > CONTACT_ONSET_N)[0]
     return int(hit[0]) if hit.size else None
-
-
-def hae_targets(policy: ReTouchPolicy, td, context) -> torch.Tensor:
-    """(B, 20, D) HAE states at the future-tactile positions, at the alignment layer."""
-    hae = policy.hae
-    state = policy.normalize_state(td.get(Keys.PROPRIO))
-    slots = hae.tactile.future_tokens(td.get(Keys.FUTURE_TACTILE))
-    latents, _ = hae.encode_prefix(context, hae.prefix_tokens(state, td.get(Keys.TACTILE_WINDOW), slots))
-    return latents
-
-
-def latent_cosine(policy: ReTouchPolicy, latents: torch.Tensor, target: torch.Tensor, offset: int) -> torch.Tensor:
-    """(B,) mean token cosine of ``g(Z)`` and the HAE targets over tokens whose interval starts >= o."""
-    first = offset // SEGMENT * NUM_FINGERS
-    return F.cosine_similarity(policy.projector(latents), target, dim=-1)[:, first:].mean(-1)
-
-
-def suffix_mse(chunk: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, offset: int) -> dict[str, torch.Tensor]:
-    """(B,) action MSE over the valid steps ``o..15`` in joint units, per joint group."""
-    m = mask[:, offset:].float()
-    err = (chunk[:, offset:] - truth[:, offset:]).pow(2)
-    return {g: (err[..., j].mean(-1) * m).sum(-1) / m.sum(-1).clamp_min(1) for g, j in JOINTS.items()}
-
-
-def diagnose_batch(policy: ReTouchPolicy, td, generator: torch.Generator, offsets) -> dict:
-    """Per-sample metrics ``{offset: {method: {"cos": (B,), "mse_all": (B,), ...}}}`` of one batch."""
-    batch = td.batch_size[0]
-    td = td.clone(False).set(Keys.NOISE, torch.randn(batch, HORIZON, STATE_DIM, generator=generator))
-    td = policy.full_pass(td)
-    context, latents0 = td.get(Keys.CONTEXT), td.get(Keys.LATENTS)
-    target = hae_targets(policy, td, context)
-    out, carried = {}, latents0
-    for i, offset in enumerate(offsets):
-        window = td.get(Keys.OFFSET_TACTILE_WINDOWS)[:, REFINE_OFFSETS.index(offset)]
-        base = td.clone(False).set(Keys.TACTILE_WINDOW, window)
-        one = policy.refine(base.clone(False).set(Keys.LATENTS, latents0), offset, update_latents=False)
-        rt = policy.refine(base.clone(False).set(Keys.LATENTS, carried), offset)
-        carried = rt.get(Keys.LATENTS)
-        out[offset] = {}
-        for name, res, z in (("one_shot", one, latents0), ("retouch", rt, carried)):
-            mse = suffix_mse(res.get(Keys.CHUNK), td.get(Keys.ACTION_CHUNK), td.get(Keys.ACTION_MASK), offset)
-            out[offset][name] = {"cos": latent_cosine(policy, z, target, offset), **{f"mse_{g}": v for g, v in mse.items()}}
-    return out
 
 
 def held_out_chunks(dataset, stride: int, max_chunks: int | None) -> tuple[list[int], list[int], list[int | None]]:

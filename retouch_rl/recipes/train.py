@@ -22,9 +22,10 @@ from retouch_rl.training.data import batches_from, heldout_batches, open_dataset
 from retouch_rl.training.ema import EMA
 from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
-from retouch_rl.training.plots import plot_loss_curves
+from retouch_rl.training.plots import plot_loss_curves, plot_validation
 from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads
 from retouch_rl.training.trainer import LoopConfig, Trainer
+from retouch_rl.training.validation import validation_metrics
 
 
 def make_policy(cfg: DictConfig, dataset) -> ReTouchPolicy:
@@ -44,19 +45,21 @@ def param_groups(policy: ReTouchPolicy) -> dict[str, list[torch.nn.Parameter]]:
 
 
 def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.device):
-    """Held-out loss terms on fixed test batches with fixed noise (comparable across steps)."""
+    """Held-out loss terms and the deployed FAE's validation metrics (``validation_metrics``) on
+    fixed test batches with fixed noise (comparable across steps)."""
+    batches = [b.to(device) for b in batches]
 
     def evaluate(step: int) -> dict[str, float]:
         state = loss.generator.get_state()
         loss.generator.manual_seed(seed)
         sums: dict[str, float] = {}
         for b in batches:
-            for k, v in loss(b.to(device)).items():
+            for k, v in loss(b).items():
                 if k.startswith("loss_"):
                     sums[f"eval/{k}"] = sums.get(f"eval/{k}", 0.0) + v.item() / len(batches)
         loss.generator.set_state(state)
         sums["eval/loss"] = sum(sums.values())
-        return sums
+        return {**sums, **validation_metrics(loss.policy, batches, seed)}
 
     return evaluate
 
@@ -100,7 +103,8 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPo
     return Trainer(
         LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
                    grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
-                   find_unused_parameters=cfg.find_unused_parameters, check_ranks_every=cfg.check_ranks_every),
+                   find_unused_parameters=cfg.find_unused_parameters, check_ranks_every=cfg.check_ranks_every,
+                   best_metric=cfg.get("best_metric")),
         model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=batches_from(loader),
         ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
         identity={"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
@@ -115,6 +119,7 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPo
 def finish(trainer: Trainer, policy: ReTouchPolicy, run_dir) -> None:
     """Plots and the deployable export (EMA weights when EMA is on)."""
     plot_loss_curves(trainer.logger.history, run_dir / "loss_curves.png")
+    plot_validation(trainer.logger.history, run_dir / "validation.png")
     if trainer.ema is not None:
         with trainer.ema.swapped_into(policy):
             policy.export_deployable(run_dir / "policy.safetensors")

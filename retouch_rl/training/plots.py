@@ -55,6 +55,25 @@ def plot_loss_curves(history: MetricHistory, path: str | Path, prefix: str = "lo
     return _save(fig, path)
 
 
+def plot_validation(history: MetricHistory, path: str | Path) -> Path:
+    """The deployed FAE on held-out chunks against the step: action MSE and latent cosine to the
+    HAE, at offset 0 and at each refinement offset (``eval/fae_mse``, ``eval/fae_mse@4``, ...)."""
+    metrics = [m for m in ("fae_mse", "latent_cos") if f"eval/{m}" in history.points]
+    if not metrics:
+        raise ValueError(f"plot_validation: no eval/fae_mse in {sorted(history.points)}")
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.6 * len(metrics), 3.2), squeeze=False)
+    for ax, metric in zip(axes.flat, metrics):
+        for key in sorted((k for k in history.points if k.split("@")[0] == f"eval/{metric}"),
+                          key=lambda k: int(k.split("@")[1]) if "@" in k else 0):
+            steps, values = history.series(key)
+            ax.plot(steps, values, "o-", lw=1.2, ms=3, label=f"offset {key.split('@')[1] if '@' in key else 0}")
+        ax.set(title={"fae_mse": "held-out action MSE", "latent_cos": "latent cosine to HAE"}[metric], xlabel="step")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def plot_patch_reconstruction(
     truth: torch.Tensor,
     predicted: torch.Tensor,

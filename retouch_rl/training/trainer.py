@@ -7,7 +7,9 @@ One step:
 2. ``loss(batch)`` under bf16 autocast where the device has it (float32 on CPU);
 3. stop on a NaN/inf term before any update (all ranks agree);
 4. backward (DDP averages gradients), clip, check the gradient norm, AdamW step, schedule, EMA;
-5. log every ``log_every``, evaluate every ``eval_every``, checkpoint every ``ckpt_every`` (rank 0).
+5. log every ``log_every``, evaluate every ``eval_every``, checkpoint every ``ckpt_every`` (rank 0);
+   an evaluation that lowers ``best_metric`` writes ``best.pt`` (for evaluation; resume uses
+   ``last.pt``).
 
 Resume restores every state, opens a fresh iterator at the stored position (the data loader's
 batch ``k`` is a pure function of its seed and ``k``), then restores all RNGs, so the continued
@@ -42,6 +44,7 @@ class LoopConfig:
     find_unused_parameters: bool = False
     check_ranks_every: int = 0  # DDP: verify every N steps that all ranks hold identical weights
     progress: bool = True
+    best_metric: str | None = None  # an evaluation metric, lower is better: its best step is kept as best.pt
 
     def __post_init__(self) -> None:
         if self.total_steps < 1:
@@ -234,8 +237,17 @@ class Trainer:
             with preserved_rng(), torch.no_grad():
                 self.model.eval()
                 metrics = dict(self.evaluate(self.step))
+            best = self.best_value()
             self.logger.log(metrics, self.step)
+            key = self.cfg.best_metric
+            if key is not None and key in metrics and (best is None or metrics[key] < best):
+                save_checkpoint(self.ckpt_dir / "best.pt", self.state([capture_rng(self.generators)]))
         D.barrier(self.ctx)
+
+    def best_value(self) -> float | None:
+        """The lowest ``best_metric`` logged so far (a resumed run keeps its history)."""
+        _, values = self.logger.history.series(self.cfg.best_metric) if self.cfg.best_metric else ([], [])
+        return min(values) if values else None
 
     def run(self) -> dict[str, float]:
         cfg, window, last = self.cfg, [], {}

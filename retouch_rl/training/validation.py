@@ -1,0 +1,84 @@
+"""Offline validation of a ReTouch policy on held-out chunks: the deployed FAE's actions and its
+latents against the HAE's, at offset 0 and at each refinement offset (App. C.3) [SPEC 8].
+
+``diagnose_batch`` gives per-sample metrics of One-shot (offset-0 latents kept) and ReTouch
+(recursively refined latents) refinement; ``validation_metrics`` averages the ReTouch ones over
+fixed held-out batches for the training loop (``eval/fae_mse``, ``eval/latent_cos`` and their
+``@<offset>`` versions). ``retouch-rl diagnose-refinement`` builds its table on the same functions.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.schema import ARM_DOF, HORIZON, NUM_FINGERS, REFINE_OFFSETS, SEGMENT, STATE_DIM, Keys
+
+JOINTS = {"all": slice(0, STATE_DIM), "arm": slice(0, ARM_DOF), "hand": slice(ARM_DOF, STATE_DIM)}
+
+
+def hae_targets(policy: ReTouchPolicy, td, context) -> torch.Tensor:
+    """(B, 20, D) HAE states at the future-tactile positions, at the alignment layer."""
+    hae = policy.hae
+    state = policy.normalize_state(td.get(Keys.PROPRIO))
+    slots = hae.tactile.future_tokens(td.get(Keys.FUTURE_TACTILE))
+    latents, _ = hae.encode_prefix(context, hae.prefix_tokens(state, td.get(Keys.TACTILE_WINDOW), slots))
+    return latents
+
+
+def latent_cosine(policy: ReTouchPolicy, latents: torch.Tensor, target: torch.Tensor, offset: int) -> torch.Tensor:
+    """(B,) mean token cosine of ``g(Z)`` and the HAE targets over tokens whose interval starts >= o."""
+    first = offset // SEGMENT * NUM_FINGERS
+    return F.cosine_similarity(policy.projector(latents), target, dim=-1)[:, first:].mean(-1)
+
+
+def suffix_mse(chunk: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, offset: int) -> dict[str, torch.Tensor]:
+    """(B,) action MSE over the valid steps ``o..15`` in joint units, per joint group."""
+    m = mask[:, offset:].float()
+    err = (chunk[:, offset:] - truth[:, offset:]).pow(2)
+    return {g: (err[..., j].mean(-1) * m).sum(-1) / m.sum(-1).clamp_min(1) for g, j in JOINTS.items()}
+
+
+def diagnose_batch(policy: ReTouchPolicy, td, generator: torch.Generator, offsets) -> dict:
+    """Per-sample metrics ``{offset: {method: {"cos": (B,), "mse_all": (B,), ...}}}`` of one batch.
+    Offset 0 is the full pass (both methods alike); ``cos`` needs an HAE and a projector."""
+    batch = td.batch_size[0]
+    td = td.clone(False).set(Keys.NOISE, torch.randn(batch, HORIZON, STATE_DIM, generator=generator))
+    td = policy.full_pass(td)
+    latents0 = td.get(Keys.LATENTS)
+    target = None
+    if policy.hae is not None and policy.projector is not None:
+        target = hae_targets(policy, td, td.get(Keys.CONTEXT))
+
+    def metrics(res, latents, offset: int) -> dict[str, torch.Tensor]:
+        mse = suffix_mse(res.get(Keys.CHUNK), td.get(Keys.ACTION_CHUNK), td.get(Keys.ACTION_MASK), offset)
+        cos = {} if target is None else {"cos": latent_cosine(policy, latents, target, offset)}
+        return {**cos, **{f"mse_{g}": v for g, v in mse.items()}}
+
+    first = metrics(td, latents0, 0)
+    out, carried = {0: {"one_shot": first, "retouch": first}}, latents0
+    for offset in offsets:
+        window = td.get(Keys.OFFSET_TACTILE_WINDOWS)[:, REFINE_OFFSETS.index(offset)]
+        base = td.clone(False).set(Keys.TACTILE_WINDOW, window)
+        one = policy.refine(base.clone(False).set(Keys.LATENTS, latents0), offset, update_latents=False)
+        rt = policy.refine(base.clone(False).set(Keys.LATENTS, carried), offset)
+        carried = rt.get(Keys.LATENTS)
+        out[offset] = {"one_shot": metrics(one, latents0, offset), "retouch": metrics(rt, carried, offset)}
+    return out
+
+
+@torch.no_grad()
+def validation_metrics(policy: ReTouchPolicy, batches: list, seed: int, offsets=REFINE_OFFSETS) -> dict[str, float]:
+    """Held-out means over ``batches`` with noise from ``seed`` (comparable across steps):
+    ``eval/fae_mse`` (the deployed FAE's chunk vs the demo's, joint units) and, with an HAE and a
+    projector, ``eval/latent_cos``; both also at each refinement offset (``eval/fae_mse@4``, ...)."""
+    gen = torch.Generator().manual_seed(seed)
+    sums: dict[str, float] = {}
+    for td in batches:
+        for offset, methods in diagnose_batch(policy, td, gen, offsets).items():
+            at = f"@{offset}" if offset else ""
+            for name, key in (("mse_all", "fae_mse"), ("cos", "latent_cos")):
+                if name in methods["retouch"]:
+                    k = f"eval/{key}{at}"
+                    sums[k] = sums.get(k, 0.0) + float(methods["retouch"][name].mean()) / len(batches)
+    return sums
