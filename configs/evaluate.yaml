@@ -1,13 +1,13 @@
 # retouch-rl evaluate: rubric scores per task and setting [SPEC 7], under an execution schedule [SPEC 5].
-# Example: retouch-rl evaluate checkpoint=runs/train/<run>/policy.safetensors tasks=all settings=standard,pull rollouts=20
+# Example: retouch-rl evaluate checkpoint=runs/train/<run>/policy.safetensors tasks=all settings=[standard,pull] rollouts=20
 #          retouch-rl evaluate policy=expert tasks=ButtonPress rollouts=5
 defaults:
   - sensor: default   # the tactile skin's errors; sensor=ideal for the true taxel forces
   - _self_
 policy: retouch       # retouch (a checkpoint under the multi-rate schedule) | expert (the scripted experts)
 checkpoint: null      # deployable export folder, training checkpoint, or train run folder
-tasks: all            # all, a comma list (ButtonPress,BottleGrasp) or a list
-settings: standard    # comma list; each task runs the settings it has (e.g. pull: BottleGrasp only)
+tasks: all            # all, one task, or a list [ButtonPress,BottleGrasp]
+settings: standard    # one setting or a list [standard,pull]; each task runs the settings it has (pull: BottleGrasp only)
 rollouts: 20          # per task and setting; rollout i is seeded seed + i
 schedule: blocking    # blocking | nonblocking | no_intra_chunk | fixed_latents
 offsets: [4, 8, 12]   # refinement offsets within the 16-step chunk

@@ -74,8 +74,9 @@ def _split_args(args: Sequence[str]) -> tuple[list[str], list[str]]:
     return flags, list(parsed.overrides)
 
 
-def _candidates(overrides: list[str]) -> list[tuple[str, list[str]]]:
-    """Every override with each of its sweep values spelled out: ``[(original, [concrete...])]``."""
+def _candidates(overrides: list[str], multirun: bool = True) -> list[tuple[str, list[str]]]:
+    """Every override with each of its sweep values spelled out: ``[(original, [concrete...])]``.
+    Without ``multirun`` a sweep is refused: Hydra would fail on it later with "Ambiguous value"."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.errors import OverrideParseException
 
@@ -88,19 +89,23 @@ def _candidates(overrides: list[str]) -> list[tuple[str, list[str]]]:
             raise UsageError(f"bad override {text!r}: {str(err).splitlines()[0]}") from None
         if override.is_sweep_override():
             key = override.get_key_element()
-            out.append((text, [f"{key}={value}" for value in override.sweep_string_iterator()]))
+            values = list(override.sweep_string_iterator())
+            if not multirun:
+                raise UsageError(f"bad override {text!r}: a comma list is a sweep (add -m for one run per value); "
+                                 f"for a list write {key}=[{','.join(values)}]")
+            out.append((text, [f"{key}={value}" for value in values]))
         else:
             out.append((text, [text]))
     return out
 
 
-def validate(config_name: str, overrides: list[str]) -> None:
+def validate(config_name: str, overrides: list[str], multirun: bool = False) -> None:
     """Compose the config with each override (and each sweep value) in turn; name the first bad one."""
     from hydra import compose, initialize_config_module
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    candidates = _candidates(overrides)
+    candidates = _candidates(overrides, multirun)
     with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
         try:
             compose(config_name=config_name)
@@ -162,7 +167,7 @@ def run_recipe(name: str, args: Sequence[str]) -> None:
         raise UsageError(f"unknown recipe {name!r}; available: {', '.join(recipes) or '(none)'}")
     flags, overrides = _split_args(args)
     if not {"--help", "-h", "--hydra-help", "--info", "-i"} & set(flags):
-        validate(module_name, overrides)
+        validate(module_name, overrides, multirun=bool({"-m", "--multirun"} & set(flags)))
     recipe = importlib.import_module(f"{RECIPE_PACKAGE}.{module_name}")
     if not callable(getattr(recipe, "main", None)):
         raise UsageError(f"recipe {name!r} defines no main(cfg)")

@@ -75,6 +75,12 @@ def test_bad_override_is_one_line_naming_it_with_exit_2(capsys, args, named):
     assert named in one_line_error(capsys)
 
 
+def test_a_comma_list_without_multirun_is_refused_with_the_list_form(capsys):
+    assert main(["evaluate", "policy=expert", "settings=standard,pull"]) == 2
+    line = one_line_error(capsys)
+    assert "'settings=standard,pull'" in line and "settings=[standard,pull]" in line and "-m" in line
+
+
 def test_run_folders_go_under_runs_not_outputs(in_tmp):
     assert main(["layout-info"]) == 0
     configs = list((in_tmp / "runs" / "layout_info").glob("*/*/.hydra/config.yaml"))

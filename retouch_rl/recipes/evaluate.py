@@ -1,6 +1,6 @@
 """Score a policy (or the scripted experts) by the rubric; write the paper's table and videos.
 
-``retouch-rl evaluate checkpoint=<path> tasks=all settings=standard,pull rollouts=20 schedule=blocking``
+``retouch-rl evaluate checkpoint=<path> tasks=all settings=[standard,pull] rollouts=20 schedule=blocking``
 rolls the checkpoint out under the multi-rate schedule on every task and setting, prints and saves
 ``scores.md`` / ``scores.json`` (tasks as columns, mean score in %, macro average, per setting) and
 a few mp4s with the tactile heat-map and the score overlaid. ``policy=expert`` scores the scripted
