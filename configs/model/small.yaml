@@ -4,7 +4,10 @@
 name: small
 views: [wrist, front, side]
 image_size: 96
+vision: patch        # patch | keypoints (conv stem + spatial-softmax keypoints)
 patch_size: 8
+keypoints: 16        # tokens per view with vision=keypoints
+conv_channels: 64
 max_text_bytes: 64
 text_patch: 4
 num_tasks: 7

@@ -3,7 +3,10 @@
 name: tiny
 views: [wrist, front, side]
 image_size: 32
+vision: patch        # patch | keypoints (conv stem + spatial-softmax keypoints)
 patch_size: 16
+keypoints: 16        # tokens per view with vision=keypoints
+conv_channels: 64
 max_text_bytes: 32
 text_patch: 4
 num_tasks: 7

@@ -16,6 +16,7 @@ from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT, VIEWS
 
 NUM_SLOTS = (HORIZON // SEGMENT) * NUM_FINGERS  # 20 future-tactile / foresight-query tokens
 NUM_OBSERVED = 2 * NUM_FINGERS  # 10 observed tactile tokens: 5 pooled history + 5 current
+VISION = ("patch", "keypoints")
 
 
 @dataclass(frozen=True)
@@ -71,10 +72,13 @@ class PolicyConfig:
 
     name: str = "small"  # the size preset these values came from
     variant: str = "full"
-    # Vision: one patch embedding shared by the views, plus a per-view embedding.
+    # Vision (modules/image_tokenizers.py): a tokenizer shared by the views, plus a per-view embedding.
     views: tuple[str, ...] = VIEWS
     image_size: int = 96  # square input; other sizes are aspect-padded and resized to it
+    vision: str = "patch"  # patch (ViT patches, pi0's shape) | keypoints (conv stem + spatial softmax)
     patch_size: int = 8
+    keypoints: int = 16  # tokens per view with vision=keypoints
+    conv_channels: int = 64  # width of the keypoint tokenizer's conv stem (a multiple of 16)
     # Language: instruction bytes (no tokenizer to download), grouped into byte patches; + task id.
     max_text_bytes: int = 64
     text_patch: int = 4
@@ -122,7 +126,7 @@ class PolicyConfig:
 
     @property
     def tokens_per_view(self) -> int:
-        return (self.image_size // self.patch_size) ** 2
+        return self.keypoints if self.vision == "keypoints" else (self.image_size // self.patch_size) ** 2
 
     @property
     def text_tokens(self) -> int:
@@ -136,6 +140,11 @@ class PolicyConfig:
     def validate(self) -> None:
         if self.variant not in VARIANTS:
             raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {self.variant!r}")
+        if self.vision not in VISION:
+            raise ValueError(f"vision: expected one of {VISION}, got {self.vision!r}")
+        if self.vision == "keypoints" and (self.keypoints < 1 or self.conv_channels % 16):
+            raise ValueError(f"keypoints/conv_channels: expected >= 1 and a multiple of 16, "
+                             f"got {self.keypoints} and {self.conv_channels}")
         if self.image_size % self.patch_size:
             raise ValueError(f"image_size: expected a multiple of patch_size={self.patch_size}, got {self.image_size}")
         if self.max_text_bytes % self.text_patch:

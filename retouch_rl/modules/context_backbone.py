@@ -28,6 +28,7 @@ from torch import nn
 
 from retouch_rl.modules.attention_mask import block_mask
 from retouch_rl.modules.configuration import PolicyConfig
+from retouch_rl.modules.image_tokenizers import image_tokenizer
 from retouch_rl.schema import Keys, check_tensor
 
 
@@ -119,41 +120,6 @@ def encode_bytes(texts: Sequence[str], max_bytes: int) -> tuple[torch.Tensor, to
     return ids, ids != 256
 
 
-def preprocess_image(img: torch.Tensor, size: int, name: str) -> torch.Tensor:
-    """``(B, H, W, 3)`` uint8 -> ``(B, 3, size, size)`` in ``[-1, 1]``; non-square inputs are padded
-    (aspect-preserving, as the paper does) before resizing."""
-    check_tensor(name, img, (None, None, 3), batch_dims=1, dtype=torch.uint8)
-    x = img.permute(0, 3, 1, 2).float() / 127.5 - 1.0
-    h, w = x.shape[-2:]
-    if h != w:
-        side = max(h, w)
-        x = F.pad(x, (0, side - w, 0, side - h), value=-1.0)
-    if x.shape[-1] != size:
-        x = F.interpolate(x, size=(size, size), mode="bilinear", align_corners=False, antialias=True)
-    return x
-
-
-class ImageTokenizer(nn.Module):
-    """Per-view patch embedding: ``(B, H, W, 3)`` uint8 per view -> ``(B, V * P, D)`` tokens."""
-
-    def __init__(self, cfg: PolicyConfig) -> None:
-        super().__init__()
-        self.views, self.size = cfg.views, cfg.image_size
-        self.patch = nn.Conv2d(3, cfg.ctx_dim, kernel_size=cfg.patch_size, stride=cfg.patch_size)
-        self.pos = nn.Parameter(torch.randn(cfg.tokens_per_view, cfg.ctx_dim) * 0.02)
-        self.view = nn.Parameter(torch.randn(len(cfg.views), cfg.ctx_dim) * 0.02)
-
-    def forward(self, images: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        tokens = []
-        for i, view in enumerate(self.views):
-            if view not in images:
-                raise ValueError(f"images: missing view {view!r}; expected views {self.views}")
-            x = preprocess_image(images[view], self.size, f"images/{view}")
-            t = self.patch(x).flatten(2).transpose(1, 2)  # (B, D, h, w) -> (B, P, D)
-            tokens.append(t + self.pos + self.view[i])
-        return torch.cat(tokens, dim=1)
-
-
 class TextTokenizer(nn.Module):
     """Instruction bytes grouped into byte patches, plus one task-id token.
 
@@ -206,7 +172,7 @@ class ScratchContextBackbone(TensorDictModuleBase):
         self.out_keys = [Keys.CONTEXT]
         self.num_layers, self.kv_heads, self.head_dim = cfg.num_layers, cfg.kv_heads, cfg.head_dim
         self.context_len, self.views = cfg.context_len, cfg.views
-        self.images = ImageTokenizer(cfg)
+        self.images = image_tokenizer(cfg)
         self.text = TextTokenizer(cfg)
         self.layers = nn.ModuleList(
             TransformerLayer(
