@@ -185,16 +185,24 @@ def test_evaluate_a_checkpoint_under_two_schedules_repeats_by_seed(tmp_path):
     assert means["c"]["label"] == "full-nonblocking"
 
 
-def test_quickstart_cli_runs_every_stage_at_tiny_size_and_exits(tmp_path):
-    """The console script end to end, in its own process: it must also exit (a 2-worker
-    collection once left TorchRL's weight-sync queue to hang the interpreter's exit)."""
+def test_quickstart_cli_runs_every_stage_at_tiny_size_into_its_own_run_folder_and_exits(tmp_path):
+    """The console script end to end, in its own process, twice from one folder: each run writes
+    only under its own run folder, and the process exits (a 2-worker collection once left TorchRL's
+    weight-sync queue to hang the interpreter's exit)."""
     script = Path(sys.executable).with_name("retouch-rl")
     args = ["preset=tiny", "optim_preset=tiny", "episodes=3", "image_size=32", "tpe_steps=10", "train_steps=10",
-            "freeze_tpe_steps=5", "rollouts=2", "max_steps=60", "collect_workers=2", f"out_dir={tmp_path}",
-            "progress=false"]
-    run = subprocess.run([str(script), "quickstart", *args], capture_output=True, text=True, timeout=240)
-    assert run.returncode == 0, run.stderr[-2000:]
-    text = (tmp_path / "quickstart_scores.md").read_text()
-    assert "| tiny-blocking | standard |" in text and "| tiny-no_intra_chunk | standard |" in text
-    assert "mean score, blocking, 2 rollouts, seed 0:" in run.stdout
-    assert (tmp_path / "train" / "policy.safetensors" / "model.safetensors").is_file()
+            "freeze_tpe_steps=5", "rollouts=2", "max_steps=60", "collect_workers=2", "progress=false"]
+    printed = []
+    for _ in range(2):
+        run = subprocess.run([str(script), "quickstart", *args], cwd=tmp_path, capture_output=True, text=True,
+                             timeout=240)
+        assert run.returncode == 0, run.stderr[-2000:]
+        assert "mean score, blocking, 2 rollouts, seed 0:" in run.stdout
+        printed += [Path(line.split(": ", 1)[1]) for line in run.stdout.splitlines() if line.startswith("run folder: ")]
+    assert [p.name for p in tmp_path.iterdir()] == ["runs"]  # nothing in the current directory
+    runs = sorted(p.parent for p in tmp_path.glob("runs/quickstart/*/*/quickstart_scores.md"))
+    assert len(runs) == 2 and sorted(printed) == runs
+    for folder in runs:
+        text = (folder / "quickstart_scores.md").read_text()
+        assert "| tiny-blocking | standard |" in text and "| tiny-no_intra_chunk | standard |" in text
+        assert (folder / "train" / "policy.safetensors" / "model.safetensors").is_file()

@@ -30,6 +30,7 @@ from retouch_rl.atomic import atomic_path, write_text_atomic
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.schema import HORIZON, REFINE_OFFSETS
+from retouch_rl.training.runtime import resolve_run_dir
 from retouch_rl.training.validation import diagnose_batch
 
 CONTACT_ONSET_N = 1.0  # [SPEC 8]
@@ -155,7 +156,7 @@ def main(cfg: DictConfig) -> None:
                              stride=int(cfg.stride), max_chunks=cfg.max_chunks, seed=int(cfg.seed))
     text = table(results)
     print(text)
-    out = Path(cfg.out_dir) if cfg.out_dir else Path.cwd()
+    out = resolve_run_dir(cfg, "diagnose_refinement")  # out_dir, else the run folder: never the current directory
     out.mkdir(parents=True, exist_ok=True)
     for name, body in (("refinement_diagnostic.md", text + "\n"),
                        ("refinement_diagnostic.json", json.dumps({str(k): v for k, v in results.items()}, indent=2))):

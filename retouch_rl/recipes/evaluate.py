@@ -9,7 +9,6 @@ latency a run repeats exactly by seed.
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -19,6 +18,7 @@ from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.collectors.schedules import make_schedule
 from retouch_rl.envs.sensor import SensorConfig
+from retouch_rl.training.runtime import resolve_run_dir
 
 POLICIES = ("retouch", "expert")
 
@@ -61,7 +61,7 @@ def main(cfg: DictConfig) -> None:
     plan = EvalPlan(
         plan=resolve_settings(settings, tasks, SETTINGS), rollouts=int(cfg.rollouts), seed=int(cfg.seed),
         image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
-        out_dir=Path(cfg.out_dir) if cfg.out_dir else Path.cwd(),
+        out_dir=resolve_run_dir(cfg, "evaluate"),  # out_dir, else the run folder
         env_kwargs={"sensor": SensorConfig.from_dict(cfg.sensor)},
     )
     make, label = policy_factory(cfg)

@@ -30,7 +30,7 @@ from retouch_rl.collectors.evaluation import EvalPlan, ScoreTable, evaluate
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
-from retouch_rl.training.runtime import save_config
+from retouch_rl.training.runtime import resolve_run_dir, save_config
 
 CONFIG_MODULE = "retouch_rl.configs"
 
@@ -108,7 +108,7 @@ def main(cfg: DictConfig) -> None:
     import torch
 
     torch.set_num_threads(int(cfg.num_threads))
-    out = Path(cfg.out_dir) if cfg.out_dir else Path.cwd()
+    out = resolve_run_dir(cfg, "quickstart")  # out_dir, else the run folder: never the current directory
     out.mkdir(parents=True, exist_ok=True)
     times = {}
     for recipe, overrides in stage_overrides(cfg, out).items():
@@ -124,3 +124,4 @@ def main(cfg: DictConfig) -> None:
     blocking = tables[0].macro("standard")
     print(f"mean score, blocking, {cfg.rollouts} rollouts, seed {cfg.seed}: {blocking:.3f}")
     save_config(cfg, out)
+    print(f"run folder: {out}")
