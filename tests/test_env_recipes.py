@@ -29,3 +29,13 @@ def test_expert_video_shows_the_rollout_until_success(tmp_path, capsys):
     assert len(frames) >= 10
     assert frames[0].shape[1] == 3 * 48
     assert "final score 1.00 (success)" in capsys.readouterr().out
+
+
+def test_without_out_the_picture_lands_in_the_run_folder(tmp_path, monkeypatch):
+    from retouch_rl.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["show-env", "task=ButtonPress", "image_size=32", "expert_steps=2"]) == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["runs"]
+    (png,) = tmp_path.glob("runs/show_env/*/*/show_env_ButtonPress_standard.png")
+    assert png.stat().st_size > 0

@@ -15,6 +15,7 @@ from omegaconf import DictConfig
 from retouch_rl.atomic import atomic_path
 from retouch_rl.envs.gym_env import TactileHandEnv
 from retouch_rl.envs.visualize import pad_to_width, score_strip, tactile_heatmaps, views_row
+from retouch_rl.training.runtime import resolve_run_dir
 
 
 def rollout_frames(env: TactileHandEnv, seed: int, max_steps: int, every: int):
@@ -45,7 +46,8 @@ def write_video(frames, out: Path, fps: int) -> dict:
 
 
 def main(cfg: DictConfig) -> None:
-    out = Path(cfg.out or f"expert_{cfg.task}_{cfg.setting}_seed{cfg.seed}.mp4")
+    name = f"expert_{cfg.task}_{cfg.setting}_seed{cfg.seed}.mp4"
+    out = Path(cfg.out) if cfg.out else resolve_run_dir(cfg, "expert_video") / name
     env = TactileHandEnv(cfg.task, cfg.setting, render=False, image_size=int(cfg.image_size))
     every = max(1, int(cfg.every))
     fps = max(1, round(1.0 / (env.control_dt * every)))

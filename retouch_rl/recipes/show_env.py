@@ -21,6 +21,7 @@ from retouch_rl.atomic import atomic_path
 from retouch_rl.envs.gym_env import TactileHandEnv  # noqa: E402
 from retouch_rl.layout import builtin_layout  # noqa: E402
 from retouch_rl.schema import FINGERS, VIEWS  # noqa: E402
+from retouch_rl.training.runtime import resolve_run_dir  # noqa: E402
 
 
 def params_table(task: str, setting: str) -> str:
@@ -82,7 +83,8 @@ def main(cfg: DictConfig) -> None:
     print(params_table(cfg.task, cfg.setting))
     if not cfg.image:
         return
-    out = Path(cfg.out or f"show_env_{cfg.task}_{cfg.setting}.png")
+    name = f"show_env_{cfg.task}_{cfg.setting}.png"
+    out = Path(cfg.out) if cfg.out else resolve_run_dir(cfg, "show_env") / name
     given = OmegaConf.to_object(cfg.setting_params) if cfg.setting_params else None
     images, tactile, info = snapshot(cfg.task, cfg.setting, int(cfg.seed), int(cfg.expert_steps), int(cfg.image_size),
                                      given)
