@@ -31,7 +31,7 @@ def run(rate: float, seeds: int) -> dict:
         dislodged.append(pulled and sim.task.dislodged)
         peaks.append(sim.task.pull_peak)
         scores.append(sim.status.credit)
-        ends[sim.termination if sim.reason is None or sim.termination == "success" else sim.reason] += 1
+        ends[sim.reason or sim.termination] += 1  # a success has no reason
     return {"dislodged": np.mean(dislodged), "peak": np.mean(peaks), "score": np.mean(scores),
             "ends": dict(ends), "finite": finite}
 

@@ -17,8 +17,8 @@ Per task and setting, over the same seeds:
 A task passes when the full expert scores >= 0.95, the best force-blind expert <= 0.6 and at
 least 0.25 below the full one, the probe's pixels agree to within ``vision_max_px`` grey levels,
 and the shear share is <= 0.3. The probe's tolerance is two levels, not zero, because a free
-object takes the first touch's push by its mass: a lighter bottle moves some 20 micrometres more,
-which shifts a grey level or two on a few edge pixels (far below a camera's noise).
+object takes the first touch's push by its mass: a lighter bottle turns some 20 microradians
+more, which shifts a grey level or two on a few edge pixels (far below a camera's noise).
 """
 from __future__ import annotations
 
