@@ -18,6 +18,8 @@ batch_size: 8         # per rank (paper: 8 global)
 tasks: null           # null: every task in the data; or a list, e.g. [BottleGrasp, SpongeWipe]
 tpe_init: null        # stage-1 encoder (pretrain_tpe's encoder.safetensors); null: TPE from scratch
 freeze_tpe_steps: 500 # TPE copies held at lr 0 for these first steps (paper: 5000)
+state_noise: 0.0      # std of Gaussian noise on the experts' normalized state input in training (0: off), against
+                      # the shortcut from the arm's position to its goal (at 0.5 it did not help: docs/learning.md)
 ema:
   enabled: false
   decay: 0.999

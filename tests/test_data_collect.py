@@ -50,6 +50,24 @@ def test_collect_stores_successful_expert_episodes(collected):
     assert (collected / "split.json").exists() and ds.stats.split_id == ds.split_id
 
 
+def test_setting_params_fix_what_the_cameras_see(collected, tmp_path):
+    import numpy as np
+
+    from retouch_rl.recipes import collect
+
+    def first_views(root):
+        ds = DemoDataset(root)
+        return [np.asarray(ds.arrays(i)["images/front"][0]) for i in range(len(ds))]
+
+    drawn = first_views(collected)
+    assert not np.array_equal(drawn[0], drawn[1])  # the pedestal is drawn anew per episode
+    collect.main(collect_cfg(tmp_path / "fixed", 2, setting_params="{x:0.56,y:0.0,height:0.06}"))
+    fixed = first_views(tmp_path / "fixed")
+    assert np.array_equal(fixed[0], fixed[1])  # held in place: only the hidden actuation force differs
+    with pytest.raises(ValueError, match="unknown setting_params"):
+        collect.main(collect_cfg(tmp_path / "bad", 1, setting_params="{heigth:0.06}"))
+
+
 def test_collect_again_with_the_same_target_adds_nothing(collected):
     before = sorted(p.name for p in (collected / "episodes").iterdir())
     run_collect(collected, 2)

@@ -67,6 +67,25 @@ def test_statistics_come_from_the_train_split_only(ds):
     assert json.loads((ds.root / "stats.json").read_text())["split_id"] == ds.split_id
 
 
+def test_delta_statistics_are_chunk_targets_minus_the_chunk_start_state(ds):
+    deltas = []
+    for i in ds.split.train:
+        a, p = (np.asarray(ds.arrays(i)[k], dtype=np.float64) for k in ("action", "proprio"))
+        deltas += [a[t + j] - p[t] for t in range(len(a)) for j in range(16) if t + j < len(a)]
+    deltas = np.stack(deltas)
+    np.testing.assert_allclose(ds.stats.action_delta_mean, deltas.mean(0), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(ds.stats.action_delta_std, deltas.std(0), rtol=1e-4)
+
+
+def test_a_statistics_cache_without_delta_entries_is_recomputed(ds):
+    path = ds.root / "stats.json"
+    old = {k: v for k, v in json.loads(path.read_text()).items() if not k.startswith("action_delta")}
+    path.write_text(json.dumps(old))
+    fresh = DemoDataset(ds.root).stats
+    np.testing.assert_allclose(fresh.action_delta_std, ds.stats.action_delta_std)
+    assert "action_delta_std" in json.loads(path.read_text())
+
+
 def test_truncated_episode_names_the_file(ds):
     f = ds.episodes[3].path / "tactile.memmap"
     with open(f, "r+b") as fh:

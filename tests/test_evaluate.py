@@ -111,6 +111,30 @@ def test_validation_metrics_are_the_deployed_chunks_error_and_the_refined_latent
     assert validation_metrics(policy, [td], seed=5) == metrics  # fixed noise: comparable across steps
 
 
+def test_start_metrics_compare_the_first_chunks_with_a_scene_blind_guess(trained):
+    _, ds, policy = trained
+    from retouch_rl.schema import ARM_DOF, HORIZON, STATE_DIM, Keys
+    from retouch_rl.training.data import heldout_starts
+    from retouch_rl.training.validation import start_metrics
+
+    starts = heldout_starts(ds)
+    assert starts.batch_size[0] == len(ds.split.ids("test"))
+    noise = torch.randn(starts.batch_size[0], HORIZON, STATE_DIM, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        chunk = policy.eval().full_pass(starts.clone(False).set(Keys.NOISE, noise)).get(Keys.CHUNK)[..., :ARM_DOF]
+    truth = starts.get(Keys.ACTION_CHUNK)[..., :ARM_DOF]
+    metrics = start_metrics(policy, starts, seed=3)
+    mse = (chunk - truth).pow(2).mean().item()
+    assert metrics["eval/start_mse"] == pytest.approx(mse, rel=1e-5)
+    blind = (truth - truth.mean(0)).pow(2).mean().item()
+    assert metrics["eval/start_blind_ratio"] == pytest.approx(mse / blind, rel=1e-5)
+    from retouch_rl.data import read_windows
+
+    first = ds.split.ids("test")[0]
+    alike = start_metrics(policy, read_windows(ds, [first, first], [0, 0]), seed=3)  # nothing to tell apart
+    assert "eval/start_blind_ratio" not in alike and alike["eval/start_mse"] >= 0.0
+
+
 def test_diagnostic_refuses_a_deployable_export(trained, tmp_path):
     _, _, policy = trained
     export = policy.export_deployable(tmp_path / "policy.safetensors")

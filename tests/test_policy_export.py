@@ -66,6 +66,39 @@ def test_chunk_is_denormalized_with_the_action_statistics(exported):
     torch.testing.assert_close(chunk, raw * s["action_std"] + s["action_mean"], rtol=1e-5, atol=1e-5)
 
 
+def test_delta_actions_are_modelled_relative_to_the_chunk_start_state(tmp_path):
+    from dataclasses import replace
+
+    policy = ReTouchPolicy(replace(PolicyConfig.preset("tiny"), actions="delta"), deploy=True).eval()
+    s = _stats()
+    s["action_delta_mean"], s["action_delta_std"] = torch.full((STATE_DIM,), 0.01), torch.full((STATE_DIM,), 0.05)
+    s["action_delta_std"][-1] = 10.0  # wider than the absolute spread: that joint stays absolute
+    policy.set_normalization(s)
+    torch.testing.assert_close(policy.action_std[:-1], s["action_delta_std"][:-1])  # the delta statistics
+    assert policy.delta_mask[:-1].eq(1).all() and policy.delta_mask[-1] == 0
+    state = torch.randn(2, STATE_DIM)
+    chunk = state.unsqueeze(1) + 0.01 + 0.05 * torch.randn(2, HORIZON, STATE_DIM)
+    normalized = policy.normalize_actions(chunk, state)
+    torch.testing.assert_close(normalized[..., :-1], (chunk - state.unsqueeze(1) - 0.01)[..., :-1] / 0.05)
+    torch.testing.assert_close(normalized[..., -1], (chunk[..., -1] - s["action_mean"][-1]) / s["action_std"][-1])
+    torch.testing.assert_close(policy.denormalize_actions(normalized, state), chunk, rtol=0, atol=1e-5)
+    td = example_inputs(policy.cfg, batch=2, seed=3)
+    td[Keys.NOISE] = torch.randn(2, HORIZON, STATE_DIM)
+    with torch.no_grad():
+        start = policy.full_pass(td.clone())
+        out = policy.refine(start.clone(), 4)
+        _, delta = policy.refinement_operator()(start[Keys.CONTEXT], policy.normalize_state(start[Keys.CHUNK_STATE]),
+                                                start[Keys.TACTILE_WINDOW], start[Keys.LATENTS], 4, start[Keys.NOISE])
+    # the env gets the expert's delta plus the state the chunk started from
+    origin = td[Keys.PROPRIO].unsqueeze(1) * policy.delta_mask
+    expected = delta * policy.action_std + policy.action_mean + origin
+    torch.testing.assert_close(out[Keys.CHUNK], expected, rtol=0, atol=1e-5)
+    deployed = ReTouchPolicy.load_deployable(policy.export_deployable(tmp_path / "delta"))
+    assert torch.equal(deployed.delta_mask, policy.delta_mask)
+    with pytest.raises(ValueError, match="action_delta_mean"):
+        policy.set_normalization({k: v for k, v in s.items() if not k.startswith("action_delta")})
+
+
 def test_load_rejects_another_layout(exported, tmp_path):
     from retouch_rl.layout import builtin_layout
 

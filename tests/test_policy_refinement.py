@@ -65,7 +65,7 @@ def test_refining_with_the_cached_prefix_equals_recomputing_everything(policy):
             lambda x, t: fae(ctx, state, td[Keys.TACTILE_WINDOW], slots, x, t).velocity,
             td[Keys.NOISE], policy.cfg.flow_steps,
         )
-    torch.testing.assert_close(cached, policy.denormalize_actions(full), rtol=0, atol=1e-5)
+    torch.testing.assert_close(cached, policy.denormalize_actions(full, td[Keys.CHUNK_STATE]), rtol=0, atol=1e-5)
 
 
 def test_refine_reuses_the_chunk_noise_and_never_runs_the_backbone(policy):
@@ -123,4 +123,4 @@ def test_refinement_operator_module_matches_policy_refine(policy):
         latents, chunk = operator(td[Keys.CONTEXT], state, td[Keys.TACTILE_WINDOW], td[Keys.LATENTS], 8, td[Keys.NOISE])
         out = policy.refine(td.clone(), 8)
     assert torch.equal(out[Keys.LATENTS], latents)
-    assert torch.equal(out[Keys.CHUNK], policy.denormalize_actions(chunk))
+    assert torch.equal(out[Keys.CHUNK], policy.denormalize_actions(chunk, td[Keys.CHUNK_STATE]))

@@ -93,6 +93,21 @@ def test_loss_is_seeded():
     assert all(torch.equal(a[k], b[k]) for k in a.keys())
 
 
+def test_state_noise_perturbs_the_state_input_in_training_only():
+    torch.manual_seed(0)
+    policy = ReTouchPolicy(PolicyConfig.preset("tiny"))
+    batch = example_inputs(policy.cfg, batch=2)
+    clean, noisy = ReTouchLoss(policy, seed=7), ReTouchLoss(policy, seed=7, state_noise=0.5)
+    policy.eval()  # evaluation: the noise is off, the losses are the clean ones
+    a, b = clean(batch), noisy(batch)
+    assert all(torch.equal(a[k], b[k]) for k in a.keys())
+    policy.train()
+    a, b = clean(batch), noisy(batch)
+    assert not torch.equal(a["loss_act_fore"], b["loss_act_fore"])
+    with pytest.raises(ValueError, match="state_noise"):
+        ReTouchLoss(policy, state_noise=-1.0)
+
+
 def test_state_primer_holds_the_carried_state():
     from torchrl.envs import TensorDictPrimer
 

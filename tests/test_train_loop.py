@@ -178,3 +178,16 @@ def test_the_lowest_evaluation_of_best_metric_is_kept_as_best_pt(tmp_path):
     trainer.run()
     best = torch.load(tmp_path / "checkpoints" / "best.pt", weights_only=True)
     assert best["step"] == 6 and trainer.best_value() == 1.0
+
+
+def test_with_ema_the_held_out_metrics_are_logged_for_the_averaged_weights_too(tmp_path):
+    t = make_trainer(tmp_path, total=6, ckpt_every=0, ema=True)
+    t.evaluate = lambda step: {"eval/weight_sum": float(sum(p.sum() for p in t.model.parameters()))}
+    t.cfg.eval_every = 3
+    t.run()
+    _, raw = t.logger.history.series("eval/weight_sum")
+    _, averaged = t.logger.history.series("eval/ema_weight_sum")
+    assert len(raw) == len(averaged) == 2
+    shadow = sum(v.sum() for k, v in t.ema.shadow.items() if k in dict(t.model.named_parameters()))
+    assert averaged[-1] == pytest.approx(float(shadow)) and averaged[-1] != pytest.approx(raw[-1])
+    assert raw[-1] == pytest.approx(float(sum(p.sum() for p in t.model.parameters())))  # weights swapped back

@@ -8,6 +8,7 @@ vision: patch        # patch | keypoints (conv stem + spatial-softmax keypoints)
 patch_size: 14
 keypoints: 16        # tokens per view with vision=keypoints
 conv_channels: 64
+actions: absolute    # absolute | delta (the chunk minus the chunk-start state, as the experts see it)
 max_text_bytes: 192
 text_patch: 4
 num_tasks: 7

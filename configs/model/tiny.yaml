@@ -7,6 +7,7 @@ vision: patch        # patch | keypoints (conv stem + spatial-softmax keypoints)
 patch_size: 16
 keypoints: 16        # tokens per view with vision=keypoints
 conv_channels: 64
+actions: absolute    # absolute | delta (the chunk minus the chunk-start state, as the experts see it)
 max_text_bytes: 32
 text_patch: 4
 num_tasks: 7

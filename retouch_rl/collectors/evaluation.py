@@ -144,6 +144,7 @@ class EvalPlan:
     max_steps: int | None = None  # None: the task's timeout
     out_dir: str | Path = "eval"
     env_kwargs: dict = field(default_factory=dict)  # SimConfig fields for make_env (e.g. sensor=...)
+    setting_params: dict | None = None  # overrides of every setting's parameters (Task.params)
 
 
 def evaluate(
@@ -175,7 +176,7 @@ def evaluate(
         for task in tasks:
             policy = make_policy()
             env = make_env(task, setting, render=render, image_size=plan.image_size, seed=plan.seed,
-                           expert_labels=expert, **plan.env_kwargs)
+                           expert_labels=expert, setting_params=plan.setting_params, **plan.env_kwargs)
             reset_rng = getattr(policy, "reset_rng", None)
             if callable(getattr(policy, "make_tensordict_primer", None)):
                 env = TransformedEnv(env, policy.make_tensordict_primer())

@@ -39,7 +39,7 @@ def load_training_checkpoint(path: Path) -> ReTouchPolicy:
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(ckpt, dict) or "model" not in ckpt or "model_config" not in ckpt:
         raise ValueError(f"checkpoint {path}: not a training checkpoint (expected 'model' and 'model_config')")
-    policy = ReTouchPolicy(PolicyConfig(**ckpt["model_config"]))
+    policy = ReTouchPolicy(PolicyConfig.from_stored(ckpt["model_config"]))
     ema = ckpt.get("ema") or {}
     weights = ema.get("shadow") if isinstance(ema, dict) and ema.get("shadow") else ckpt["model"]
     policy.load_state_dict(weights, strict=True)

@@ -197,7 +197,10 @@ class DemoDataset:
             if path.exists():
                 d = fmt.read_json(path, "statistics")
                 if d.get("split_id") == self.split_id:
-                    stats = DatasetStats.from_dict(d)
+                    try:
+                        stats = DatasetStats.from_dict(d)
+                    except KeyError:  # a cache from an older version: recompute it
+                        stats = None
             if stats is None:
                 stats = self.compute_stats()
                 _try_write(path, stats.to_dict())

@@ -1,7 +1,9 @@
 """Normalization statistics of the train split [SPEC 2, 4].
 
 - taxels: per force axis mean/std ``(3,)`` over every taxel of every finger and frame (TPE input);
-- actions and proprio: per dimension mean/std ``(18,)`` (flow matching works on normalized chunks).
+- actions and proprio: per dimension mean/std ``(18,)`` (flow matching works on normalized chunks);
+- action deltas: per dimension mean/std ``(18,)`` of ``action[t + j] - proprio[t]`` over the chunk
+  steps ``j < 16`` (the ``actions=delta`` chunk representation, relative to the chunk-start state).
 
 Computed once by streaming the memory-mapped episodes in float64 (the dataset is never loaded
 whole) and cached in ``stats.json`` together with the ``split_id`` they belong to. Test-split
@@ -15,9 +17,11 @@ from typing import Iterable
 import numpy as np
 import torch
 
+from retouch_rl.schema import HORIZON
+
 STD_FLOOR = 1e-6  # a constant dimension (e.g. a joint the expert never moves) must not divide by 0
 CHUNK_STEPS = 256  # frames read at a time while streaming
-NAMES = ("taxel", "action", "proprio")
+NAMES = ("taxel", "action", "proprio", "action_delta")
 STAT_KEYS = tuple(f"{n}_{s}" for n in NAMES for s in ("mean", "std"))
 
 
@@ -31,6 +35,8 @@ class DatasetStats:
     action_std: torch.Tensor  # (18,)
     proprio_mean: torch.Tensor  # (18,)
     proprio_std: torch.Tensor  # (18,)
+    action_delta_mean: torch.Tensor  # (18,)
+    action_delta_std: torch.Tensor  # (18,)
     num_frames: int
     split_id: str
 
@@ -48,6 +54,9 @@ class DatasetStats:
 
     @classmethod
     def from_dict(cls, d: dict) -> "DatasetStats":
+        missing = [k for k in (*STAT_KEYS, "num_frames", "split_id") if k not in d]
+        if missing:
+            raise KeyError(f"statistics: missing entries {missing}")
         tensors = {k: torch.tensor(d[k], dtype=torch.float32) for k in STAT_KEYS}
         return cls(**tensors, num_frames=int(d["num_frames"]), split_id=str(d["split_id"]))
 
@@ -76,7 +85,7 @@ class _Moments:
 def compute_stats(episodes: Iterable[dict[str, np.ndarray]], split_id: str) -> DatasetStats:
     """Stream ``{"tactile": (T,5,120,3), "action": (T,18), "proprio": (T,18)}`` arrays of the
     train episodes into their statistics."""
-    taxel, action, proprio = _Moments(3), _Moments(18), _Moments(18)
+    taxel, action, proprio, delta = _Moments(3), _Moments(18), _Moments(18), _Moments(18)
     frames = 0
     for ep in episodes:
         length = ep["action"].shape[0]
@@ -86,9 +95,15 @@ def compute_stats(episodes: Iterable[dict[str, np.ndarray]], split_id: str) -> D
             taxel.add(np.asarray(ep["tactile"][lo:hi]).reshape(-1, 3))
             action.add(np.asarray(ep["action"][lo:hi]))
             proprio.add(np.asarray(ep["proprio"][lo:hi]))
+        add_deltas(delta, np.asarray(ep["action"]), np.asarray(ep["proprio"]))
     if frames == 0:
         raise ValueError("stats: the train split has no frames; cannot compute normalization statistics")
-    tm, ts = taxel.mean_std()
-    am, as_ = action.mean_std()
-    pm, ps = proprio.mean_std()
-    return DatasetStats(tm, ts, am, as_, pm, ps, num_frames=frames, split_id=split_id)
+    moments = [m.mean_std() for m in (taxel, action, proprio, delta)]
+    return DatasetStats(*(t for pair in moments for t in pair), num_frames=frames, split_id=split_id)
+
+
+def add_deltas(moments: _Moments, action: np.ndarray, proprio: np.ndarray) -> None:
+    """Add ``action[t + j] - proprio[t]`` for every chunk step ``j < HORIZON`` inside the episode
+    (a chunk's padding past the end holds the last action, which these steps already cover)."""
+    for j in range(min(HORIZON, action.shape[0])):
+        moments.add(action[j:].astype(np.float64) - proprio[: action.shape[0] - j])

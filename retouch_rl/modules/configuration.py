@@ -17,6 +17,7 @@ from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT, VIEWS
 NUM_SLOTS = (HORIZON // SEGMENT) * NUM_FINGERS  # 20 future-tactile / foresight-query tokens
 NUM_OBSERVED = 2 * NUM_FINGERS  # 10 observed tactile tokens: 5 pooled history + 5 current
 VISION = ("patch", "keypoints")
+ACTIONS = ("absolute", "delta")  # chunk representation: joint targets, or targets minus the chunk-start state
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,8 @@ class PolicyConfig:
     patch_size: int = 8
     keypoints: int = 16  # tokens per view with vision=keypoints
     conv_channels: int = 64  # width of the keypoint tokenizer's conv stem (a multiple of 16)
+    # Actions: the env always gets absolute joint targets; ``delta`` is how the experts see them.
+    actions: str = "delta"
     # Language: instruction bytes (no tokenizer to download), grouped into byte patches; + task id.
     max_text_bytes: int = 64
     text_patch: int = 4
@@ -142,6 +145,8 @@ class PolicyConfig:
             raise ValueError(f"variant: expected one of {sorted(VARIANTS)}, got {self.variant!r}")
         if self.vision not in VISION:
             raise ValueError(f"vision: expected one of {VISION}, got {self.vision!r}")
+        if self.actions not in ACTIONS:
+            raise ValueError(f"actions: expected one of {ACTIONS}, got {self.actions!r}")
         if self.vision == "keypoints" and (self.keypoints < 1 or self.conv_channels % 16):
             raise ValueError(f"keypoints/conv_channels: expected >= 1 and a multiple of 16, "
                              f"got {self.keypoints} and {self.conv_channels}")
@@ -179,21 +184,27 @@ class PolicyConfig:
             values["variant"] = variant if isinstance(variant, str) else variant["name"]
         return cls(**values)
 
+    @classmethod
+    def from_stored(cls, values: Mapping[str, Any]) -> "PolicyConfig":
+        """Rebuild the config saved with a checkpoint or export (``to_dict``). One saved before the
+        ``actions`` field existed modelled absolute joint targets."""
+        return cls(**{"actions": "absolute", **values})
+
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict (tuples as lists); ``PolicyConfig(**d)`` round-trips it."""
+        """JSON-friendly dict (tuples as lists); ``PolicyConfig.from_stored(d)`` round-trips it."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
 
 
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(
-        name="tiny", image_size=32, patch_size=16, max_text_bytes=32, text_patch=4,
+        name="tiny", actions="absolute", image_size=32, patch_size=16, max_text_bytes=32, text_patch=4,
         num_layers=2, ctx_dim=64, ctx_heads=4, ctx_mlp=128, head_dim=16, kv_heads=2,
         expert_dim=32, expert_heads=2, expert_mlp=64, tpe_preset="tiny", flat_hidden=32,
         align_layer=1, projector_dim=32, time_embed_dim=16,
     ),
     "small": PolicyConfig(),
     "paper": PolicyConfig(
-        name="paper", image_size=224, patch_size=14, max_text_bytes=192, text_patch=4,
+        name="paper", actions="absolute", image_size=224, patch_size=14, max_text_bytes=192, text_patch=4,
         num_layers=18, ctx_dim=2048, ctx_heads=8, ctx_mlp=16384, head_dim=256, kv_heads=1,
         expert_dim=1024, expert_heads=8, expert_mlp=4096, tpe_preset="paper", flat_hidden=1024,
         align_layer=12, projector_dim=1024, time_embed_dim=1024,

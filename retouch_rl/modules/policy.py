@@ -8,7 +8,10 @@ alignment projector. Inference is two calls, carried through the TensorDict unde
 
 Normalization: actions and proprio are normalized with dataset statistics held as buffers;
 ``Keys.CHUNK`` is always denormalized (absolute joint commands, rad). ``Keys.CHUNK_STATE`` is the raw
-proprio at the chunk start. The training losses live in ``objectives/policy_loss.py``.
+proprio at the chunk start. With ``actions="delta"`` the experts model the chunk minus that state
+on the joints of ``delta_mask`` (``action_mean``/``action_std`` then hold those deltas' statistics):
+a reach is a small motion from where the arm is, and a position servo's force is its target minus
+its measured angle, so both are resolved finely. The training losses live in ``objectives/policy_loss.py``.
 """
 from __future__ import annotations
 
@@ -32,6 +35,18 @@ from retouch_rl.modules.refinement import RefinementOperator, offsets_tensor, re
 from retouch_rl.schema import HISTORY, HORIZON, REFINE_OFFSETS, STATE_DIM, TACTILE_FRAME, Keys, check_tensor
 
 STD_FLOOR = 1e-4  # joints that never move in the demos keep a finite scale
+
+
+def _mean_std(stats: Any, name: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(name_mean, name_std)``, both ``(18,)``, checked."""
+    mean, std = _stat(stats, name, "mean"), _stat(stats, name, "std")
+    if mean is None or std is None:
+        raise ValueError(f"stats: missing {name}_mean/{name}_std, expected shape ({STATE_DIM},)")
+    check_tensor(f"{name}_mean", mean, (STATE_DIM,), batch_dims=0)
+    check_tensor(f"{name}_std", std, (STATE_DIM,), batch_dims=0)
+    if (std < 0).any():
+        raise ValueError(f"{name}_std: expected values >= 0, got {std.tolist()}")
+    return mean, std
 
 
 def _stat(stats: Any, name: str, part: str) -> torch.Tensor | None:
@@ -78,6 +93,8 @@ class ReTouchPolicy(TensorDictModuleBase):
         for name in ("action", "proprio"):
             self.register_buffer(f"{name}_mean", torch.zeros(STATE_DIM))
             self.register_buffer(f"{name}_std", torch.ones(STATE_DIM))
+        if cfg.actions == "delta":  # 1 on the joints modelled as deltas (set with the statistics)
+            self.register_buffer("delta_mask", torch.ones(STATE_DIM))
 
     def _check_backbone(self) -> None:
         b, c = self.backbone, self.cfg
@@ -94,20 +111,23 @@ class ReTouchPolicy(TensorDictModuleBase):
 
     # --- normalization ----------------------------------------------------------------------------
     def set_normalization(self, stats: Mapping[str, Any] | Any) -> None:
-        """Load dataset statistics: ``action_*``/``proprio_*`` ``(18,)`` and ``taxel_*`` ``(3,)`` mean/std.
+        """Load dataset statistics: ``action_*``/``proprio_*`` ``(18,)`` and ``taxel_*`` ``(3,)`` mean/std,
+        and with ``actions="delta"`` also ``action_delta_*`` ``(18,)``.
 
+        With ``actions="delta"`` a joint is modelled as a delta where its delta spread is narrower
+        than its absolute one (the arm, a pressing finger); a joint the demos hold at one target (a
+        curled finger) stays absolute, since its delta would carry the state's whole spread.
         Accepts a mapping or object with ``action_mean`` ... fields, or nested ``{"action": {"mean": ..}}``.
         """
-        for name in ("action", "proprio"):
-            mean, std = _stat(stats, name, "mean"), _stat(stats, name, "std")
-            if mean is None or std is None:
-                raise ValueError(f"stats: missing {name}_mean/{name}_std, expected shape ({STATE_DIM},)")
-            check_tensor(f"{name}_mean", mean, (STATE_DIM,), batch_dims=0)
-            check_tensor(f"{name}_std", std, (STATE_DIM,), batch_dims=0)
-            if (std < 0).any():
-                raise ValueError(f"{name}_std: expected values >= 0, got {std.tolist()}")
-            getattr(self, f"{name}_mean").copy_(mean)
-            getattr(self, f"{name}_std").copy_(std.clamp_min(STD_FLOOR))
+        (action_mean, action_std), (proprio_mean, proprio_std) = _mean_std(stats, "action"), _mean_std(stats, "proprio")
+        if self.cfg.actions == "delta":
+            delta_mean, delta_std = _mean_std(stats, "action_delta")
+            use = delta_std < action_std
+            self.delta_mask.copy_(use.float())
+            action_mean, action_std = torch.where(use, delta_mean, action_mean), torch.where(use, delta_std, action_std)
+        for name, value in (("action_mean", action_mean), ("action_std", action_std.clamp_min(STD_FLOOR)),
+                            ("proprio_mean", proprio_mean), ("proprio_std", proprio_std.clamp_min(STD_FLOOR))):
+            getattr(self, name).copy_(value)
         mean, std = _stat(stats, "taxel", "mean"), _stat(stats, "taxel", "std")
         if mean is not None and std is not None:
             for enc in self.tactile_encoders():
@@ -127,11 +147,19 @@ class ReTouchPolicy(TensorDictModuleBase):
     def normalize_state(self, proprio: torch.Tensor) -> torch.Tensor:
         return (proprio - self.proprio_mean) / self.proprio_std
 
-    def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return (actions - self.action_mean) / self.action_std
+    def _origin(self, state: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, 18)``: what the modelled chunk is relative to (the state on delta joints, else 0)."""
+        mask = self.delta_mask if self.cfg.actions == "delta" else torch.zeros_like(self.action_mean)
+        return (state * mask).unsqueeze(1)
 
-    def denormalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
-        return actions * self.action_std + self.action_mean
+    def normalize_actions(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """``(B, 16, 18)`` absolute joint targets -> the experts' normalized chunk; ``state`` ``(B, 18)``
+        is the raw chunk-start proprio (used by ``actions="delta"``)."""
+        return (actions - self._origin(state) - self.action_mean) / self.action_std
+
+    def denormalize_actions(self, chunk: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """The inverse of ``normalize_actions``: absolute joint targets ``(B, 16, 18)``, rad."""
+        return chunk * self.action_std + self.action_mean + self._origin(state)
 
     # --- inputs -----------------------------------------------------------------------------------
     def encode_context(self, td: TensorDict) -> TensorDict:
@@ -182,7 +210,7 @@ class ReTouchPolicy(TensorDictModuleBase):
         td.set(Keys.CHUNK_STATE, proprio)
         td.set(Keys.NOISE, noise)
         td.set(Keys.LATENTS, latents)
-        td.set(Keys.CHUNK, self.denormalize_actions(chunk))
+        td.set(Keys.CHUNK, self.denormalize_actions(chunk, proprio))
         return td
 
     def forward(self, td: TensorDict) -> TensorDict:
@@ -203,13 +231,14 @@ class ReTouchPolicy(TensorDictModuleBase):
         for key in (Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS):
             if key not in td.keys(True):
                 raise ValueError(f"{key}: missing; call full_pass first (refine reads the carried policy state)")
-        state = self.normalize_state(self._proprio(td, Keys.CHUNK_STATE))
+        raw_state = self._proprio(td, Keys.CHUNK_STATE)
+        state = self.normalize_state(raw_state)
         latents, chunk = refine_chunk(
             self.fae, td.get(Keys.CONTEXT), state, self._window(td), td.get(Keys.LATENTS),
             offsets_tensor(offset, batch), td.get(Keys.NOISE), self.cfg.flow_steps, update,
         )
         td.set(Keys.LATENTS, latents)
-        td.set(Keys.CHUNK, self.denormalize_actions(chunk))
+        td.set(Keys.CHUNK, self.denormalize_actions(chunk, raw_state))
         return td
 
     def refinement_operator(self) -> RefinementOperator:
@@ -253,7 +282,7 @@ class ReTouchPolicy(TensorDictModuleBase):
             raise ValueError("export_deployable: only the built-in backbone is exported; save an adapter's weights itself")
         path = Path(path)
         path.mkdir(parents=True, exist_ok=True)
-        keep = ("backbone.", "fae.", "action_", "proprio_")
+        keep = ("backbone.", "fae.", "action_", "proprio_", "delta_mask")
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if k.startswith(keep)}
         meta = {
             "config": self.cfg.to_dict(),
@@ -277,7 +306,7 @@ class ReTouchPolicy(TensorDictModuleBase):
             layout = TactileLayout.from_dict(meta["layout_spec"]) if "layout_spec" in meta else builtin_layout()
         if meta["layout_fingerprint"] != layout.fingerprint():
             raise ValueError(f"{path}: layout {meta['layout']!r} does not match the given layout {layout.name!r}")
-        policy = cls(PolicyConfig(**meta["config"]), layout, deploy=True)
+        policy = cls(PolicyConfig.from_stored(meta["config"]), layout, deploy=True)
         policy.load_state_dict(load_file(str(path / "model.safetensors")), strict=True)
         return policy.eval()
 

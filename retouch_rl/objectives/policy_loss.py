@@ -11,6 +11,8 @@
   (not carried) latents; the chunk's ``(eps, t)`` is reused, as inference reuses the chunk's noise.
 - ``loss_aux_force`` (``tactile_vla`` only): 0.2 x MSE of the auxiliary force queries.
 
+``state_noise`` (training only) adds Gaussian noise of that std to the experts' normalized state input.
+
 Every ``loss_*`` entry is already weighted: the total loss is their sum. ``align_cosine`` is a
 detached diagnostic. ``Keys.ACTION_MASK`` removes padded steps from every action term, and padded inputs are replaced by
 the last valid command (``hold_last_valid``), so padding values never reach the model.
@@ -71,11 +73,14 @@ class ReTouchLoss(LossModule):
 
     default_keys = _AcceptedKeys
 
-    def __init__(self, policy: ReTouchPolicy, seed: int = 0) -> None:
+    def __init__(self, policy: ReTouchPolicy, seed: int = 0, state_noise: float = 0.0) -> None:
         super().__init__()
         if policy.cfg.switches.foresight and policy.hae is None:
             raise ValueError("policy: built with deploy=True (no HAE); the training loss needs the full model")
-        self.policy = policy
+        if not state_noise >= 0.0:
+            raise ValueError(f"state_noise: expected a std >= 0 (normalized state units), got {state_noise}")
+        self.policy, self.state_noise = policy, float(state_noise)
+        self.state_generator = torch.Generator().manual_seed(seed + 1)  # apart, so the flow draws stay as without it
         self.generator = torch.Generator().manual_seed(seed)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -91,8 +96,13 @@ class ReTouchLoss(LossModule):
         p, cfg, sw = self.policy, self.policy.cfg, self.policy.cfg.switches
         batch, dev = td.batch_size[0], p.action_mean.device
         mask = self._get(td, "action_mask", (HORIZON,)).bool()
-        actions = p.normalize_actions(hold_last_valid(self._get(td, "action_chunk", (HORIZON, STATE_DIM)), mask))
-        state = p.normalize_state(self._get(td, "proprio", (STATE_DIM,)))
+        raw_state = self._get(td, "proprio", (STATE_DIM,))
+        chunk = hold_last_valid(self._get(td, "action_chunk", (HORIZON, STATE_DIM)), mask)
+        actions, state = p.normalize_actions(chunk, raw_state), p.normalize_state(raw_state)
+        if self.state_noise and p.training:
+            # Only the experts' state input is perturbed (a delta chunk keeps its exact origin), to
+            # weaken the shortcut from the arm's position to its goal (docs/learning.md, section 2).
+            state = state + self.state_noise * sample_noise(state.shape, self.state_generator).to(dev)
         window = self._get(td, "tactile_window", (10, *TACTILE_FRAME)) if p.uses_tactile else None
         context = p.encode_context(td)
 

@@ -29,6 +29,7 @@ from retouch_rl.data import format as fmt
 from retouch_rl.envs.sensor import SensorConfig
 from retouch_rl.layout import builtin_layout
 from retouch_rl.schema import VIEWS, Keys
+from retouch_rl.training.runtime import setting_params
 
 STATE_FILE = "collect_state.json"
 STEP_KEYS = (Keys.TACTILE, Keys.PROPRIO, Keys.ACTION)
@@ -131,7 +132,7 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
     sensor = SensorConfig.from_dict(cfg.sensor)
     env_fns = [
         functools.partial(make_env, task, cfg.setting, render=True, image_size=int(cfg.image_size), seed=s,
-                          expert_labels=True, sensor=sensor)
+                          expert_labels=True, sensor=sensor, setting_params=setting_params(cfg))
         for s in seeds
     ]
     collector = make_collector(env_fns, int(cfg.frames_per_batch))

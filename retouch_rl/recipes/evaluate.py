@@ -18,7 +18,7 @@ from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.collectors.schedules import make_schedule
 from retouch_rl.envs.sensor import SensorConfig
-from retouch_rl.training.runtime import resolve_run_dir
+from retouch_rl.training.runtime import resolve_run_dir, setting_params
 
 POLICIES = ("retouch", "expert")
 
@@ -63,6 +63,7 @@ def main(cfg: DictConfig) -> None:
         image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
         out_dir=resolve_run_dir(cfg, "evaluate"),  # out_dir, else the run folder
         env_kwargs={"sensor": SensorConfig.from_dict(cfg.sensor)},
+        setting_params=setting_params(cfg),
     )
     make, label = policy_factory(cfg)
     table = evaluate(make, plan, label=label, expert=cfg.policy == "expert",

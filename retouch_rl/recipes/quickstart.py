@@ -30,7 +30,7 @@ from retouch_rl.collectors.evaluation import EvalPlan, ScoreTable, evaluate
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
-from retouch_rl.training.runtime import resolve_run_dir, save_config
+from retouch_rl.training.runtime import resolve_run_dir, save_config, setting_params
 
 CONFIG_MODULE = "retouch_rl.configs"
 
@@ -63,15 +63,22 @@ def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
               f"model={cfg.preset}", f"model.image_size={cfg.image_size}", f"num_threads={cfg.num_threads}"]
     return {
         "collect": [f"task={cfg.task}", f"episodes={cfg.episodes}", f"out={demos}", f"image_size={cfg.image_size}",
-                    f"num_workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}"],
+                    f"num_workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}",
+                    f"setting_params={params_override(cfg)}"],
         "pretrain_tpe": [f"data.dir={demos}", f"steps={cfg.tpe_steps}", f"out_dir={tpe}",
                          f"ckpt_every={cfg.tpe_steps}", f"eval_every={cfg.tpe_steps}", "log_every=10", *common],
         "train": [f"data.dir={demos}", f"steps={cfg.train_steps}", f"out_dir={train}",
                   f"batch_size={cfg.batch_size}", f"tpe_init={tpe / 'encoder.safetensors'}",
                   f"freeze_tpe_steps={cfg.freeze_tpe_steps}", f"ckpt_every={cfg.train_steps}",
                   f"eval_every={cfg.train_steps}", "log_every=10", f"optim={cfg.optim_preset}",
-                  f"data.augment.enabled={str(cfg.augment).lower()}", *common],
+                  f"data.augment.enabled={str(cfg.augment).lower()}", f"ema.enabled={str(cfg.ema).lower()}", *common],
     }
+
+
+def params_override(cfg: DictConfig) -> str:
+    """``cfg.setting_params`` as a Hydra override value (``null`` or ``{key:value,...}``)."""
+    given = setting_params(cfg)
+    return "null" if not given else "{" + ",".join(f"{k}:{v}" for k, v in given.items()) + "}"
 
 
 def evaluate_schedule(checkpoint: str, schedule: str, plan: EvalPlan, latency: str, seed: int, label: str,
@@ -89,7 +96,7 @@ def eval_plan(cfg: DictConfig, out: Path, schedule: str) -> EvalPlan:
     """The quickstart's rollouts of ``cfg.task`` under ``schedule``, saved in ``out/eval/<schedule>``."""
     return EvalPlan(plan={"standard": [str(cfg.task)]}, rollouts=int(cfg.rollouts), seed=int(cfg.seed),
                     image_size=int(cfg.image_size), videos=int(cfg.videos), max_steps=cfg.max_steps,
-                    out_dir=out / "eval" / schedule)
+                    out_dir=out / "eval" / schedule, setting_params=setting_params(cfg))
 
 
 def evaluate_schedules(cfg: DictConfig, out: Path) -> list[ScoreTable]:

@@ -18,14 +18,14 @@ from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.objectives.policy_loss import ReTouchLoss
 from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import plain
-from retouch_rl.training.data import batches_from, heldout_batches, open_dataset, train_loader
+from retouch_rl.training.data import batches_from, heldout_batches, heldout_starts, open_dataset, train_loader
 from retouch_rl.training.ema import EMA
 from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_validation
 from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads
 from retouch_rl.training.trainer import LoopConfig, Trainer
-from retouch_rl.training.validation import validation_metrics
+from retouch_rl.training.validation import start_metrics, validation_metrics
 
 
 def make_policy(cfg: DictConfig, dataset) -> ReTouchPolicy:
@@ -44,10 +44,12 @@ def param_groups(policy: ReTouchPolicy) -> dict[str, list[torch.nn.Parameter]]:
             "policy": [p for p in policy.parameters() if id(p) not in tpe]}
 
 
-def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.device):
+def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.device, starts=None):
     """Held-out loss terms and the deployed FAE's validation metrics (``validation_metrics``) on
-    fixed test batches with fixed noise (comparable across steps)."""
+    fixed test batches with fixed noise (comparable across steps), and ``start_metrics`` on the
+    test episodes' first windows ``starts``."""
     batches = [b.to(device) for b in batches]
+    starts = starts.to(device) if starts is not None else None
 
     def evaluate(step: int) -> dict[str, float]:
         state = loss.generator.get_state()
@@ -59,7 +61,8 @@ def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.dev
                     sums[f"eval/{k}"] = sums.get(f"eval/{k}", 0.0) + v.item() / len(batches)
         loss.generator.set_state(state)
         sums["eval/loss"] = sum(sums.values())
-        return {**sums, **validation_metrics(loss.policy, batches, seed)}
+        start = start_metrics(loss.policy, starts, seed) if starts is not None else {}
+        return {**sums, **validation_metrics(loss.policy, batches, seed), **start}
 
     return evaluate
 
@@ -94,7 +97,7 @@ def main(cfg: DictConfig) -> None:
 def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPolicy, run_dir, logger: RunLogger,
                  resolved: dict) -> Trainer:
     """Loss (noise seeded per rank), AdamW with the ``tpe``/``policy`` groups, loader, EMA, eval."""
-    loss = ReTouchLoss(policy, seed=cfg.seed + 1_000_003 * ctx.rank).to(ctx.device)
+    loss = ReTouchLoss(policy, seed=cfg.seed + 1_000_003 * ctx.rank, state_noise=cfg.state_noise).to(ctx.device)
     groups = param_groups(policy)
     optimizer, scheduler = build_optimizer(groups, cfg.optim, cfg.steps,
                                            frozen_steps={"tpe": cfg.freeze_tpe_steps} if groups["tpe"] else None)
@@ -110,8 +113,9 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPo
         identity={"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
                   "split_id": dataset.split_id},
         ema=EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None,
-        generators={"loss": loss.generator},
-        evaluate=make_evaluate(loss, heldout_batches(dataset, cfg.batch_size, cfg.eval_batches), cfg.seed, ctx.device),
+        generators={"loss": loss.generator, "state_noise": loss.state_generator},
+        evaluate=make_evaluate(loss, heldout_batches(dataset, cfg.batch_size, cfg.eval_batches), cfg.seed, ctx.device,
+                               heldout_starts(dataset)),
         extra_state=lambda: {"config": plain(resolved)},
     )
 

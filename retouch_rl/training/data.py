@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
 from retouch_rl.data.dataset import DemoDataset
+from retouch_rl.data.windows import read_windows
 from retouch_rl.data.window_sampler import WindowLoader, loader_from_config, make_window_loader
 from retouch_rl.training.runtime import check_data_dir
 
@@ -55,8 +56,16 @@ def batches_from(loader: WindowLoader) -> Callable[[int], Iterator]:
 
 
 def heldout_batches(dataset: DemoDataset, batch_size: int, max_batches: int) -> list:
-    """The first ``max_batches`` in-order batches of the test split, unaugmented (fixed across evals)."""
+    """``max_batches`` batches of the test split, unaugmented, the same at every evaluation: a fixed
+    shuffle, so they sample every phase of every test episode (in order, 4 batches of 8 were the
+    first 32 steps of one episode)."""
     n_windows = sum(dataset.episodes[i].length for i in dataset.split.test)
     bs = max(1, min(batch_size, n_windows))
-    loader = make_window_loader(dataset, "test", batch_size=bs, seed=0, augment=False, mode="epoch", shuffle=False)
+    loader = make_window_loader(dataset, "test", batch_size=bs, seed=0, augment=False, mode="epoch", shuffle=True)
     return [b for _, b in zip(range(min(max_batches, len(loader))), loader)]
+
+
+def heldout_starts(dataset: DemoDataset):
+    """One window per test episode, at its first step: ``(E,)`` TensorDict (see ``start_metrics``)."""
+    test = list(dataset.split.test)
+    return read_windows(dataset, test, [0] * len(test))

@@ -28,6 +28,12 @@ def resolve_run_dir(cfg: DictConfig, recipe: str) -> Path:
         return Path("runs") / recipe / time.strftime("%Y-%m-%d_%H-%M-%S")
 
 
+def setting_params(cfg: DictConfig) -> dict | None:
+    """``cfg.setting_params`` (overrides of a setting's parameters) as a plain dict, or None."""
+    given = cfg.get("setting_params")
+    return OmegaConf.to_container(given) if given else None
+
+
 def check_run_dir(run_dir: Path, resume: bool) -> Path | None:
     """The checkpoint to resume from (None for a fresh run); refuse to silently overwrite a run."""
     last = run_dir / "checkpoints" / "last.pt"

@@ -237,6 +237,9 @@ class Trainer:
             with preserved_rng(), torch.no_grad():
                 self.model.eval()
                 metrics = dict(self.evaluate(self.step))
+                if self.ema is not None:  # the averaged weights too, side by side (eval/ema_<name>)
+                    with self.ema.swapped_into(self.model):
+                        metrics.update({k.replace("eval/", "eval/ema_", 1): v for k, v in self.evaluate(self.step).items()})
             best = self.best_value()
             self.logger.log(metrics, self.step)
             key = self.cfg.best_metric

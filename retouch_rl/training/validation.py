@@ -4,7 +4,7 @@ latents against the HAE's, at offset 0 and at each refinement offset (App. C.3) 
 ``diagnose_batch`` gives per-sample metrics of One-shot (offset-0 latents kept) and ReTouch
 (recursively refined latents) refinement; ``validation_metrics`` averages the ReTouch ones over
 fixed held-out batches for the training loop (``eval/fae_mse``, ``eval/latent_cos`` and their
-``@<offset>`` versions). ``retouch-rl diagnose-refinement`` builds its table on the same functions.
+``@<offset>`` versions); ``start_metrics`` asks whether the policy reads the scene at all. ``retouch-rl diagnose-refinement`` builds its table on the same functions.
 """
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.schema import ARM_DOF, HORIZON, NUM_FINGERS, REFINE_OFFSETS, SEGMENT, STATE_DIM, Keys
 
 JOINTS = {"all": slice(0, STATE_DIM), "arm": slice(0, ARM_DOF), "hand": slice(ARM_DOF, STATE_DIM)}
+SAME_START = 1e-8  # rad^2: first chunks spread less than this start alike (no scene to read)
 
 
 def hae_targets(policy: ReTouchPolicy, td, context) -> torch.Tensor:
@@ -82,3 +83,23 @@ def validation_metrics(policy: ReTouchPolicy, batches: list, seed: int, offsets=
                     k = f"eval/{key}{at}"
                     sums[k] = sums.get(k, 0.0) + float(methods["retouch"][name].mean()) / len(batches)
     return sums
+
+
+@torch.no_grad()
+def start_metrics(policy: ReTouchPolicy, starts, seed: int) -> dict[str, float]:
+    """The first chunk of each held-out episode (``starts``: ``(E,)`` windows at t = 0), arm joints.
+
+    Every episode starts from the same pose, so there only the images say where the target is:
+    ``eval/start_mse`` is the arm's action MSE and ``eval/start_blind_ratio`` its ratio to a
+    scene-blind guess (the mean of those first chunks). A ratio near 1 or above means the policy
+    does not read the scene: later chunks can still look right by following the state's path.
+    Where every episode starts alike (a fixed layout) the guess is right and there is no ratio.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    td = starts.clone(False).set(Keys.NOISE, torch.randn(starts.batch_size[0], HORIZON, STATE_DIM, generator=gen))
+    arm = JOINTS["arm"]
+    pred, truth = policy.full_pass(td).get(Keys.CHUNK)[..., arm], starts.get(Keys.ACTION_CHUNK)[..., arm]
+    mse = float((pred - truth).pow(2).mean())
+    blind = float((truth - truth.mean(0, keepdim=True)).pow(2).mean())
+    ratio = {"eval/start_blind_ratio": mse / blind} if blind > SAME_START else {}
+    return {"eval/start_mse": mse, **ratio}
