@@ -182,7 +182,7 @@ def test_the_lowest_evaluation_of_best_metric_is_kept_as_best_pt(tmp_path):
 
 def test_with_ema_the_held_out_metrics_are_logged_for_the_averaged_weights_too(tmp_path):
     t = make_trainer(tmp_path, total=6, ckpt_every=0, ema=True)
-    t.evaluate = lambda step: {"eval/weight_sum": float(sum(p.sum() for p in t.model.parameters()))}
+    t.evaluate = lambda step: {"eval/weight_sum": float(sum(p.detach().sum() for p in t.model.parameters()))}
     t.cfg.eval_every = 3
     t.run()
     _, raw = t.logger.history.series("eval/weight_sum")
@@ -190,4 +190,4 @@ def test_with_ema_the_held_out_metrics_are_logged_for_the_averaged_weights_too(t
     assert len(raw) == len(averaged) == 2
     shadow = sum(v.sum() for k, v in t.ema.shadow.items() if k in dict(t.model.named_parameters()))
     assert averaged[-1] == pytest.approx(float(shadow)) and averaged[-1] != pytest.approx(raw[-1])
-    assert raw[-1] == pytest.approx(float(sum(p.sum() for p in t.model.parameters())))  # weights swapped back
+    assert raw[-1] == pytest.approx(float(sum(p.detach().sum() for p in t.model.parameters())))  # weights swapped back
