@@ -147,10 +147,9 @@ class ReTouchPolicy(TensorDictModuleBase):
     def normalize_state(self, proprio: torch.Tensor) -> torch.Tensor:
         return (proprio - self.proprio_mean) / self.proprio_std
 
-    def _origin(self, state: torch.Tensor) -> torch.Tensor:
+    def _origin(self, state: torch.Tensor) -> torch.Tensor | float:
         """``(B, 1, 18)``: what the modelled chunk is relative to (the state on delta joints, else 0)."""
-        mask = self.delta_mask if self.cfg.actions == "delta" else torch.zeros_like(self.action_mean)
-        return (state * mask).unsqueeze(1)
+        return (state * self.delta_mask).unsqueeze(1) if self.cfg.actions == "delta" else 0.0
 
     def normalize_actions(self, actions: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """``(B, 16, 18)`` absolute joint targets -> the experts' normalized chunk; ``state`` ``(B, 18)``

@@ -44,12 +44,12 @@ def param_groups(policy: ReTouchPolicy) -> dict[str, list[torch.nn.Parameter]]:
             "policy": [p for p in policy.parameters() if id(p) not in tpe]}
 
 
-def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.device, starts=None):
+def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.device, starts):
     """Held-out loss terms and the deployed FAE's validation metrics (``validation_metrics``) on
     fixed test batches with fixed noise (comparable across steps), and ``start_metrics`` on the
     test episodes' first windows ``starts``."""
     batches = [b.to(device) for b in batches]
-    starts = starts.to(device) if starts is not None else None
+    starts = starts.to(device)
 
     def evaluate(step: int) -> dict[str, float]:
         state = loss.generator.get_state()
@@ -61,8 +61,7 @@ def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.dev
                     sums[f"eval/{k}"] = sums.get(f"eval/{k}", 0.0) + v.item() / len(batches)
         loss.generator.set_state(state)
         sums["eval/loss"] = sum(sums.values())
-        start = start_metrics(loss.policy, starts, seed) if starts is not None else {}
-        return {**sums, **validation_metrics(loss.policy, batches, seed), **start}
+        return {**sums, **validation_metrics(loss.policy, batches, seed), **start_metrics(loss.policy, starts, seed)}
 
     return evaluate
 
@@ -113,7 +112,7 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPo
         identity={"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
                   "split_id": dataset.split_id},
         ema=EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None,
-        generators={"loss": loss.generator, "state_noise": loss.state_generator},
+        generators={"loss": loss.generator, **({"state_noise": loss.state_generator} if cfg.state_noise else {})},
         evaluate=make_evaluate(loss, heldout_batches(dataset, cfg.batch_size, cfg.eval_batches), cfg.seed, ctx.device,
                                heldout_starts(dataset)),
         extra_state=lambda: {"config": plain(resolved)},
