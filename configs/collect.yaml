@@ -6,7 +6,7 @@ defaults:
 task: all             # a task name (retouch_rl.envs.TASKS) or all (every implemented task)
 episodes: 10          # successful demonstrations wanted per task; rerunning resumes up to this
 setting: standard     # one of SETTINGS[task]
-setting_params: null  # overrides of the setting's parameters, e.g. {height: 0.06} (retouch-rl show-env lists them)
+setting_params: null  # overrides of the setting's parameters, e.g. {height: 0.06}, or per task {ButtonPress: {x: 0.56}} (retouch-rl show-env lists them)
 out: null             # dataset folder (created; an existing one is resumed)
 image_size: 96        # camera images, pixels (224 in the paper)
 num_workers: auto     # env processes (auto: min(2, cpu count)); 1 runs in this process

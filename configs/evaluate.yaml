@@ -16,7 +16,7 @@ latency:              # sim-time inference latency
   mode: fixed         # fixed | measured (the model's own wall time; not reproducible)
   full_ms: 52.25
   refine_ms: 19.54
-setting_params: null  # overrides of the settings' parameters, e.g. {height: 0.06}
+setting_params: null  # overrides of the settings' parameters, e.g. {height: 0.06}, or per task {ButtonPress: {x: 0.56}}
 seed: 0
 image_size: 96        # rendered view size
 videos: 2             # mp4s per task and setting (the first rollouts); 0: none

@@ -8,13 +8,14 @@ setting_params:       # the pedestal held at one place; its button's actuation f
   height: 0.06
 episodes: 60          # expert demonstrations collected (about 95 steps each)
 image_size: 64        # rendered views, and the policy's input size (the small preset's 96 costs 2.3x per step)
+patch_size: 16        # ViT patch of the image tokens: 16 per 64 px view (the preset's 8: 64 per view, 2x per step); null: the preset's
 collect_workers: 2    # env processes while collecting
 preset: small         # policy size preset (configs/model/<preset>.yaml)
 optim_preset: quickstart  # configs/optim/<name>.yaml
 augment: false        # SPEC 6 augmentation; off for this short run: a random crop or rotation of the
                       # front view moves the button by about its own radius, and 1.4k steps cannot average that out
 tpe_steps: 150        # stage-1 updates
-train_steps: 1400     # stage-2 updates
+train_steps: 2400     # stage-2 updates (about 5 min on 2 cores; docs/learning.md has the curve)
 batch_size: 8
 freeze_tpe_steps: 50
 ema: true            # train keeps an EMA of the weights and exports it (ema.enabled): 0.35 -> 0.75 on seed 1

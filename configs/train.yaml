@@ -27,6 +27,8 @@ log_every: 10
 ckpt_every: 500       # periodic checkpoint (a multiple of log_every); a final one is always written
 eval_every: 500       # held-out losses (also at the end); 0: only at the end
 eval_batches: 4
+snapshot_every: 0     # keep the deployable policy every N steps and at the end in snapshots/, with the run's
+                      # minutes so far (retouch-rl learning-curve scores them); 0: off
 best_metric: eval/fae_mse  # held-out FAE action MSE: its lowest evaluation is kept as checkpoints/best.pt; null: none
 find_unused_parameters: false  # DDP: set true only for a variant with parameters unused by the loss
 check_ranks_every: 0  # DDP: every N steps assert all ranks hold identical weights (0: off)

@@ -191,3 +191,26 @@ def test_with_ema_the_held_out_metrics_are_logged_for_the_averaged_weights_too(t
     shadow = sum(v.sum() for k, v in t.ema.shadow.items() if k in dict(t.model.named_parameters()))
     assert averaged[-1] == pytest.approx(float(shadow)) and averaged[-1] != pytest.approx(raw[-1])
     assert raw[-1] == pytest.approx(float(sum(p.detach().sum() for p in t.model.parameters())))  # weights swapped back
+
+
+def test_snapshots_every_n_steps_and_at_the_end_and_minutes_carry_over_a_resume(tmp_path):
+    from retouch_rl.training.checkpoint import load_checkpoint, save_checkpoint
+
+    seen = []
+    part = make_trainer(tmp_path, total=8, ckpt_every=4)
+    part.cfg.snapshot_every, part.snapshot = 3, lambda step, minutes: seen.append((step, minutes))
+    part.run()
+    assert [s for s, _ in seen] == [3, 6, 8]  # every 3 steps, and the last one
+    assert all(0 <= a <= b for (_, a), (_, b) in zip(seen, seen[1:]))
+    last = part.last_path
+    ckpt = load_checkpoint(last)
+    assert ckpt["minutes"] >= seen[-1][1]
+    save_checkpoint(last, {**ckpt, "minutes": 5.0})  # as if the first part had run five minutes
+    resumed = make_trainer(tmp_path, total=10, ckpt_every=4)
+    resumed.cfg.snapshot_every, resumed.snapshot = 3, lambda step, minutes: seen.append((step, minutes))
+    resumed.resume()
+    assert 5.0 <= resumed.minutes() < 5.5
+    resumed.run()
+    assert seen[3][0] == 9 and seen[4][0] == 10 and seen[3][1] >= 5.0  # the resumed clock goes on from 5 min
+    with pytest.raises(ValueError, match="snapshot_every"):
+        LoopConfig(total_steps=4, snapshot_every=-1)

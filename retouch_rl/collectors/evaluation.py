@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -144,7 +145,7 @@ class EvalPlan:
     max_steps: int | None = None  # None: the task's timeout
     out_dir: str | Path = "eval"
     env_kwargs: dict = field(default_factory=dict)  # SimConfig fields for make_env (e.g. sensor=...)
-    setting_params: dict | None = None  # overrides of every setting's parameters (Task.params)
+    setting_params: dict | None = None  # overrides of the settings' parameters, for every task or keyed by task
 
 
 def evaluate(
@@ -167,6 +168,7 @@ def evaluate(
 
     from retouch_rl.collectors.rollout_video import write_rollout_video
     from retouch_rl.envs import CONTROL_DT, make_env
+    from retouch_rl.envs.task import task_setting_params
 
     if plan.rollouts < 1:
         raise ValueError(f"rollouts: expected >= 1, got {plan.rollouts}")
@@ -176,7 +178,8 @@ def evaluate(
         for task in tasks:
             policy = make_policy()
             env = make_env(task, setting, render=render, image_size=plan.image_size, seed=plan.seed,
-                           expert_labels=expert, setting_params=plan.setting_params, **plan.env_kwargs)
+                           expert_labels=expert, setting_params=task_setting_params(plan.setting_params, task),
+                           **plan.env_kwargs)
             reset_rng = getattr(policy, "reset_rng", None)
             if callable(getattr(policy, "make_tensordict_primer", None)):
                 env = TransformedEnv(env, policy.make_tensordict_primer())
@@ -194,3 +197,19 @@ def evaluate(
                 progress(f"{task}/{setting}: mean score {sum(scores) / len(scores):.3f} over {len(scores)} rollouts")
     table.save(out_dir)
     return table
+
+
+def evaluate_checkpoint(checkpoint: str, schedule: str, plan: EvalPlan, latency: str, seed: int, label: str,
+                        bar: int = 0) -> ScoreTable:
+    """Score a trained policy (``load_policy``'s ``checkpoint``) under ``schedule`` with the
+    ``latency`` preset, on one torch thread: a worker of a process pool, one per core."""
+    import torch
+
+    from retouch_rl.collectors.latency import LatencyConfig
+    from retouch_rl.collectors.multirate_policy import MultiRatePolicy
+    from retouch_rl.collectors.policy_loading import load_policy
+
+    torch.set_num_threads(1)
+    model = load_policy(checkpoint)
+    make = partial(MultiRatePolicy, model, schedule, latency=LatencyConfig.preset(latency), seed=seed)
+    return evaluate(make, plan, label=label, progress=print, bar_position=bar)

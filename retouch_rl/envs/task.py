@@ -255,6 +255,22 @@ def make_task(name: str, setting: str = "standard", setting_params: Mapping | No
     return task_class(name)(setting, setting_params)
 
 
+def task_setting_params(setting_params: Mapping | None, task: str) -> dict | None:
+    """``task``'s overrides in ``setting_params``: a mapping keyed by task names
+    (``{ButtonPress: {x: 0.56}, CobGrasp: {height: 0.05}}``) gives each named task its own and the
+    others none; any other mapping (``{height: 0.06}``) applies to every task."""
+    if not setting_params:
+        return None
+    named = [k for k in setting_params if k in registered_tasks()]
+    if named and len(named) != len(setting_params):
+        raise ValueError(f"setting_params: mixes task names {named} with parameters "
+                         f"{sorted(set(setting_params) - set(named))}; key it by task or by parameter, not both")
+    if not named:
+        return dict(setting_params)
+    given = setting_params.get(task)
+    return dict(given) if given else None
+
+
 def task_id(name: str) -> int:
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")

@@ -116,10 +116,16 @@ class TrajectoryCutter:
 
 def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict, bar: tqdm) -> dict:
     from retouch_rl.envs import make_env
-    from retouch_rl.envs.task import task_id as task_index
+    from retouch_rl.envs.task import task_id as task_index, task_setting_params
 
     key = f"{task}/{cfg.setting}"
-    have = sum(1 for e in _stored(writer) if e["task"] == task and e["setting"] == cfg.setting)
+    params = task_setting_params(setting_params(cfg), task)
+    stored = [e for e in _stored(writer) if e["task"] == task and e["setting"] == cfg.setting]
+    mixed = [e for e in stored if e.get("extra", {}).get("setting_params", params) != params]
+    if mixed:  # a resumed collection must not mix layouts (episodes written before this field pass)
+        raise ValueError(f"setting_params: {writer.root} holds {key} episodes collected with "
+                         f"{mixed[0]['extra']['setting_params']}, this run asks for {params}; use another out")
+    have = len(stored)
     need = int(cfg.episodes) - have
     st = state.setdefault(key, {"runs": 0, "attempts": 0, "rejected": 0})
     if need <= 0:
@@ -132,7 +138,7 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
     sensor = SensorConfig.from_dict(cfg.sensor)
     env_fns = [
         functools.partial(make_env, task, cfg.setting, render=True, image_size=int(cfg.image_size), seed=s,
-                          expert_labels=True, sensor=sensor, setting_params=setting_params(cfg))
+                          expert_labels=True, sensor=sensor, setting_params=params)
         for s in seeds
     ]
     collector = make_collector(env_fns, int(cfg.frames_per_batch))
@@ -148,7 +154,8 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                 scores.append(score)
                 if success and kept < need:
                     writer.write(ep, task=task, success=True, score=score, setting=cfg.setting,
-                                 instruction=text, seed=seeds[w], extra={"run": rnd, "worker": w})
+                                 instruction=text, seed=seeds[w],
+                                 extra={"run": rnd, "worker": w, "setting_params": params})
                     kept += 1
                     bar.update(1)
                 elif not success:

@@ -20,16 +20,12 @@ import importlib
 import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
-from functools import partial
 from pathlib import Path
 
 from omegaconf import DictConfig
 
 from retouch_rl.atomic import write_text_atomic
-from retouch_rl.collectors.evaluation import EvalPlan, ScoreTable, evaluate
-from retouch_rl.collectors.latency import LatencyConfig
-from retouch_rl.collectors.multirate_policy import MultiRatePolicy
-from retouch_rl.collectors.policy_loading import load_policy
+from retouch_rl.collectors.evaluation import EvalPlan, ScoreTable, evaluate_checkpoint
 from retouch_rl.training.runtime import resolve_run_dir, save_config, setting_params
 
 CONFIG_MODULE = "retouch_rl.configs"
@@ -60,7 +56,8 @@ def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
     """The command line of each training stage."""
     demos, tpe, train = out / "demos", out / "pretrain_tpe", out / "train"
     common = [f"seed={cfg.seed}", "logger=none", f"progress={str(cfg.progress).lower()}", "device=cpu",
-              f"model={cfg.preset}", f"model.image_size={cfg.image_size}", f"num_threads={cfg.num_threads}"]
+              f"model={cfg.preset}", f"model.image_size={cfg.image_size}", f"num_threads={cfg.num_threads}",
+              *([f"model.patch_size={cfg.patch_size}"] if cfg.get("patch_size") else [])]
     return {
         "collect": [f"task={cfg.task}", f"episodes={cfg.episodes}", f"out={demos}", f"image_size={cfg.image_size}",
                     f"num_workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}",
@@ -76,20 +73,18 @@ def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
 
 
 def params_override(cfg: DictConfig) -> str:
-    """``cfg.setting_params`` as a Hydra override value (``null`` or ``{key:value,...}``)."""
-    given = setting_params(cfg)
-    return "null" if not given else "{" + ",".join(f"{k}:{v}" for k, v in given.items()) + "}"
+    """``cfg.setting_params`` as a Hydra override value (``null``, ``{key:value,...}``, nested per task)."""
+    return hydra_value(setting_params(cfg))
 
 
-def evaluate_schedule(checkpoint: str, schedule: str, plan: EvalPlan, latency: str, seed: int, label: str,
-                      bar: int) -> ScoreTable:
-    """Score the trained policy under ``schedule`` (runs in its own process, one torch thread)."""
-    import torch
-
-    torch.set_num_threads(1)
-    model = load_policy(checkpoint)
-    make = partial(MultiRatePolicy, model, schedule, latency=LatencyConfig.preset(latency), seed=seed)
-    return evaluate(make, plan, label=label, progress=print, bar_position=bar)
+def hydra_value(value) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, dict):
+        return "{" + ",".join(f"{k}:{hydra_value(v)}" for k, v in value.items()) + "}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(hydra_value(v) for v in value) + "]"
+    return str(value)
 
 
 def eval_plan(cfg: DictConfig, out: Path, schedule: str) -> EvalPlan:
@@ -105,7 +100,7 @@ def evaluate_schedules(cfg: DictConfig, out: Path) -> list[ScoreTable]:
     checkpoint = str(out / "train" / "policy.safetensors")
     print(f"\n== evaluate schedule={','.join(schedules)} rollouts={cfg.rollouts} max_steps={cfg.max_steps}", flush=True)
     with ProcessPoolExecutor(len(schedules), mp_context=multiprocessing.get_context("spawn")) as pool:
-        jobs = [pool.submit(evaluate_schedule, checkpoint, schedule, eval_plan(cfg, out, schedule), str(cfg.latency),
+        jobs = [pool.submit(evaluate_checkpoint, checkpoint, schedule, eval_plan(cfg, out, schedule), str(cfg.latency),
                             int(cfg.seed), f"{cfg.preset}-{schedule}", bar)
                 for bar, schedule in enumerate(schedules)]
         return [job.result() for job in jobs]

@@ -6,9 +6,13 @@ Both experts' Tactile-Patch Encoders start from stage 1 (``tpe_init=<run>/encode
 and stay frozen for ``freeze_tpe_steps`` (*paper* 5k); AdamW + warmup + cosine; bf16 autocast on
 GPUs that have it, float32 on CPU; optional EMA; ``resume=true out_dir=<run>`` continues a killed
 run step for step; under ``torchrun`` it trains with DDP. Outputs in the run folder: ``config.yaml``,
-``checkpoints/{last,final}.pt``, ``policy.safetensors`` (deployable FAE), ``loss_curves.png``, logs.
+``checkpoints/{last,final}.pt``, ``policy.safetensors`` (deployable FAE), ``loss_curves.png``, logs,
+and with ``snapshot_every`` the deployable policy along the way (``snapshots/``, for learning curves).
 """
 from __future__ import annotations
+
+import contextlib
+from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -23,6 +27,7 @@ from retouch_rl.training.ema import EMA
 from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_validation
+from retouch_rl.training.snapshots import keep_snapshot
 from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads
 from retouch_rl.training.trainer import LoopConfig, Trainer
 from retouch_rl.training.validation import start_metrics, validation_metrics
@@ -102,29 +107,33 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPo
                                            frozen_steps={"tpe": cfg.freeze_tpe_steps} if groups["tpe"] else None)
     loader = train_loader(cfg.data, dataset, batch_size=cfg.batch_size, seed=cfg.seed, tasks=cfg.tasks,
                           rank=ctx.rank, world_size=ctx.world_size)
+    ema = EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None
     return Trainer(
         LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
                    grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
                    find_unused_parameters=cfg.find_unused_parameters, check_ranks_every=cfg.check_ranks_every,
-                   best_metric=cfg.get("best_metric")),
+                   best_metric=cfg.get("best_metric"), snapshot_every=int(cfg.get("snapshot_every") or 0)),
         model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=batches_from(loader),
         ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
         identity={"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
                   "split_id": dataset.split_id},
-        ema=EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None,
+        ema=ema,
         generators={"loss": loss.generator, **({"state_noise": loss.state_generator} if cfg.state_noise else {})},
         evaluate=make_evaluate(loss, heldout_batches(dataset, cfg.batch_size, cfg.eval_batches), cfg.seed, ctx.device,
                                heldout_starts(dataset)),
         extra_state=lambda: {"config": plain(resolved)},
+        snapshot=lambda step, minutes: keep_snapshot(lambda path: export(policy, ema, path), run_dir, step, minutes),
     )
 
 
+def export(policy: ReTouchPolicy, ema: EMA | None, path) -> Path:
+    """The deployable export at ``path``: the EMA weights when EMA is on."""
+    with ema.swapped_into(policy) if ema is not None else contextlib.nullcontext():
+        return policy.export_deployable(path)
+
+
 def finish(trainer: Trainer, policy: ReTouchPolicy, run_dir) -> None:
-    """Plots and the deployable export (EMA weights when EMA is on)."""
+    """Plots and the deployable export."""
     plot_loss_curves(trainer.logger.history, run_dir / "loss_curves.png")
     plot_validation(trainer.logger.history, run_dir / "validation.png")
-    if trainer.ema is not None:
-        with trainer.ema.swapped_into(policy):
-            policy.export_deployable(run_dir / "policy.safetensors")
-    else:
-        policy.export_deployable(run_dir / "policy.safetensors")
+    export(policy, trainer.ema, run_dir / "policy.safetensors")

@@ -1,4 +1,4 @@
-"""End-of-run PNGs: loss curves, and the encoder's patch reconstruction like the paper's Fig. 5.
+"""End-of-run PNGs: loss curves, the encoder's patch reconstruction like the paper's Fig. 5, learning curves.
 
 Fig. 5 shows, per finger, the ground-truth patch-wise magnitudes of the contact-gated mean forces
 next to the ones the force head reconstructs from the finger token. :func:`plot_patch_reconstruction`
@@ -100,5 +100,29 @@ def plot_patch_reconstruction(
     axes[0].set_ylabel("|mean force| (normalized)")
     axes[-1].legend(fontsize=7)
     fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_learning_curve(rows: list[dict], path: str | Path) -> Path:
+    """Mean score against training minutes (``learning-curve``'s rows: label, step, minutes, task,
+    score): one line per (run, task), and a multi-task run's mean over its tasks in bold."""
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for label in dict.fromkeys(r["label"] for r in rows):
+        mine = [r for r in rows if r["label"] == label]
+        tasks = list(dict.fromkeys(r["task"] for r in mine))
+        steps = sorted({r["step"] for r in mine})
+        minutes = [next(r["minutes"] for r in mine if r["step"] == s) for s in steps]
+        single = len(tasks) == 1
+        for task in tasks:
+            scores = [next(r["score"] for r in mine if r["step"] == s and r["task"] == task) for s in steps]
+            ax.plot(minutes, scores, "o-" if single else "-", lw=1.0, ms=4, alpha=1.0 if single else 0.45,
+                    label=label if single else f"{label}: {task}")
+        if not single:
+            mean = [sum(r["score"] for r in mine if r["step"] == s) / len(tasks) for s in steps]
+            ax.plot(minutes, mean, "o-", lw=2.4, ms=5, label=f"{label}: mean of {len(tasks)} tasks")
+    ax.set(xlabel="training minutes (wall clock)", ylabel="mean score", ylim=(-0.03, 1.03))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     return _save(fig, path)

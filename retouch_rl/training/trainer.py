@@ -9,7 +9,11 @@ One step:
 4. backward (DDP averages gradients), clip, check the gradient norm, AdamW step, schedule, EMA;
 5. log every ``log_every``, evaluate every ``eval_every``, checkpoint every ``ckpt_every`` (rank 0);
    an evaluation that lowers ``best_metric`` writes ``best.pt`` (for evaluation; resume uses
-   ``last.pt``).
+   ``last.pt``); ``snapshot(step, minutes)`` every ``snapshot_every`` steps and at the end (the
+   recipe keeps a deployable policy there, for learning curves).
+
+``minutes`` is the run's wall-clock time so far, evaluations and checkpoints included (a resumed run
+adds the time before its checkpoint): what a learning curve puts on its x axis.
 
 Resume restores every state, opens a fresh iterator at the stored position (the data loader's
 batch ``k`` is a pure function of its seed and ``k``), then restores all RNGs, so the continued
@@ -45,6 +49,7 @@ class LoopConfig:
     check_ranks_every: int = 0  # DDP: verify every N steps that all ranks hold identical weights
     progress: bool = True
     best_metric: str | None = None  # an evaluation metric, lower is better: its best step is kept as best.pt
+    snapshot_every: int = 0  # 0: no snapshots
 
     def __post_init__(self) -> None:
         if self.total_steps < 1:
@@ -52,6 +57,8 @@ class LoopConfig:
         if self.ckpt_every and self.ckpt_every % self.log_every:
             # a resume starts at a checkpoint; it must also start a fresh logging window
             raise ValueError(f"ckpt_every ({self.ckpt_every}) must be a multiple of log_every ({self.log_every})")
+        if self.snapshot_every < 0:
+            raise ValueError(f"snapshot_every: expected >= 0 (0: off), got {self.snapshot_every}")
         if self.precision not in ("auto", "bf16", "fp32"):
             raise ValueError(f"precision: expected auto, bf16 or fp32, got {self.precision!r}")
 
@@ -100,6 +107,7 @@ class Trainer:
         generators: named ``torch.Generator``s outside the global RNG (the sampler's).
         evaluate: ``fn(step) -> {name: float}`` run on rank 0 every ``eval_every`` steps and at the end.
         extra_state: ``fn() -> dict`` of more things to checkpoint (the resolved config).
+        snapshot: ``fn(step, minutes)`` run on rank 0 every ``snapshot_every`` steps and at the end.
     """
 
     def __init__(self, cfg: LoopConfig, *, model: nn.Module, loss: nn.Module, optimizer: torch.optim.Optimizer,
@@ -107,11 +115,13 @@ class Trainer:
                  ctx: D.DistContext, run_dir: Path, logger: RunLogger, identity: Mapping[str, Any],
                  ema: EMA | None = None, generators: Mapping[str, torch.Generator] | None = None,
                  evaluate: Callable[[int], Mapping[str, float]] | None = None,
-                 extra_state: Callable[[], dict] | None = None, batch_size: int = 1):
+                 extra_state: Callable[[], dict] | None = None, batch_size: int = 1,
+                 snapshot: Callable[[int, float], None] | None = None):
         self.cfg, self.model, self.optimizer, self.scheduler = cfg, model, optimizer, scheduler
         self.make_batches, self.ctx, self.logger, self.ema = make_batches, ctx, logger, ema
         self.identity, self.generators = dict(identity), dict(generators or {})
         self.evaluate, self.extra_state, self.batch_size = evaluate, extra_state, batch_size
+        self.snapshot = snapshot
         self.run_dir = Path(run_dir)
         self.ckpt_dir = self.run_dir / "checkpoints"
         self.loss = D.wrap_ddp(_LossTerms(loss), ctx, cfg.find_unused_parameters)
@@ -119,6 +129,11 @@ class Trainer:
         self.step = 0  # optimizer steps done
         self.batches = 0  # batches drawn from the iterator
         self._iter: Iterator | None = None
+        self._clock = time.perf_counter()  # minutes() counts from here (moved back on resume)
+
+    def minutes(self) -> float:
+        """Wall-clock minutes of this run so far, the time before a resume included."""
+        return (time.perf_counter() - self._clock) / 60.0
 
     # ---- checkpoints ----------------------------------------------------------------------------
     @property
@@ -134,6 +149,7 @@ class Trainer:
             "rng": rng,  # one entry per rank: each rank draws its own noise
             "step": self.step,
             "batches": self.batches,
+            "minutes": self.minutes(),
             "world_size": self.ctx.world_size,
             "history": self.logger.history.state_dict(),
             "extra": self.extra_state() if self.extra_state else {},
@@ -161,6 +177,7 @@ class Trainer:
                 raise ValueError(f"resume: {path or self.last_path} has no EMA state but this run has ema.enabled=true")
             self.ema.load_state_dict(ckpt["ema"])
         self.step, self.batches = int(ckpt["step"]), int(ckpt["batches"])
+        self._clock = time.perf_counter() - 60.0 * float(ckpt.get("minutes", 0.0))  # older checkpoints: from now
         self.logger.history.load_state_dict(ckpt["history"], upto_step=self.step)
         if self.ctx.is_main:
             self.logger.rewind(self.step)
@@ -223,6 +240,7 @@ class Trainer:
         mean["time/steps_per_s"] = 1.0 / max(step_s, 1e-9)
         mean["time/samples_per_s"] = self.batch_size * self.ctx.world_size / max(step_s, 1e-9)
         mean["time/data_share"] = data_s / max(step_s, 1e-9)
+        mean["time/minutes"] = self.minutes()
         self.logger.log(mean, step)
         return mean
 
@@ -247,6 +265,11 @@ class Trainer:
                 save_checkpoint(self.ckpt_dir / "best.pt", self.state([capture_rng(self.generators)]))
         D.barrier(self.ctx)
 
+    def _snapshot(self) -> None:
+        if self.snapshot is not None and self.ctx.is_main:
+            self.snapshot(self.step, self.minutes())
+        D.barrier(self.ctx)
+
     def best_value(self) -> float | None:
         """The lowest ``best_metric`` logged so far (a resumed run keeps its history)."""
         _, values = self.logger.history.series(self.cfg.best_metric) if self.cfg.best_metric else ([], [])
@@ -254,6 +277,8 @@ class Trainer:
 
     def run(self) -> dict[str, float]:
         cfg, window, last = self.cfg, [], {}
+        if self.step == 0:
+            self._clock = time.perf_counter()
         bar = progress(cfg.total_steps, self.step, desc="train", enabled=cfg.progress and self.ctx.is_main)
         try:
             while self.step < cfg.total_steps:
@@ -267,11 +292,15 @@ class Trainer:
                     self._check_ranks()
                 if cfg.eval_every and self.step % cfg.eval_every == 0 and self.step < cfg.total_steps:
                     self._run_eval()
+                if cfg.snapshot_every and self.step % cfg.snapshot_every == 0 and self.step < cfg.total_steps:
+                    self._snapshot()
                 if cfg.ckpt_every and self.step % cfg.ckpt_every == 0:
                     self.save()
         finally:
             bar.close()
         self._run_eval()
+        if cfg.snapshot_every:
+            self._snapshot()
         self.save()
         self.save("final.pt")
         return last
