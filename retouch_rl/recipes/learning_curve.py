@@ -47,9 +47,10 @@ def run_tasks(run: Path) -> list[str]:
 
 def curve_jobs(cfg: DictConfig) -> list[dict]:
     """One job per (run, snapshot): what to roll out, and where its scores go."""
-    runs = [Path(r) for r in (OmegaConf.to_object(cfg.runs) if OmegaConf.is_list(cfg.runs) else [cfg.runs])]
-    if not runs or any(r is None for r in runs):
+    given = OmegaConf.to_object(cfg.runs) if OmegaConf.is_list(cfg.runs) else [cfg.runs]
+    if not given or any(r is None for r in given):
         raise ValueError("runs: expected one or more train run folders, e.g. runs=[runs/train/<run>]")
+    runs = [Path(r) for r in given]
     labels = list(cfg.labels) if cfg.get("labels") else [r.name for r in runs]
     if len(labels) != len(runs):
         raise ValueError(f"labels: expected one per run ({len(runs)}), got {len(labels)}")
