@@ -1,3 +1,3 @@
 # retouch-rl dataset-info: describe a demonstration dataset.
 dir: null       # dataset folder
-verify: false   # true: full read checking every file's crc32 and NaN in taxels/actions/proprio
+verify: false   # true: full read checking for unknown files, every file's crc32 and NaN in taxels/actions/proprio

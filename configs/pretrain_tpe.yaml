@@ -25,5 +25,6 @@ eval_every: 500     # the six held-out diagnostics; also at the end
 eval_batches: 8
 check_ranks_every: 0  # DDP: every N steps assert all ranks hold identical weights (0: off)
 progress: true
-resume: false
+resume: false       # continue out_dir's run; refused unless the config equals the checkpoint's (see train.yaml)
+extend: false       # with resume=true: a new, larger steps budget, the lr schedule re-stretched (see train.yaml)
 out_dir: null

@@ -23,15 +23,21 @@ state_noise: 0.0      # std of Gaussian noise on the experts' normalized state i
 ema:
   enabled: false
   decay: 0.999
-log_every: 10
+log_every: 10         # >= 1
 ckpt_every: 500       # periodic checkpoint (a multiple of log_every); a final one is always written
 eval_every: 500       # held-out losses (also at the end); 0: only at the end
-eval_batches: 4
+eval_batches: 4       # held-out batches per evaluation (>= 1)
 snapshot_every: 0     # keep the deployable policy every N steps and at the end in snapshots/, with the run's
                       # minutes so far (retouch-rl learning-curve scores them); 0: off
 best_metric: eval/fae_mse  # held-out FAE action MSE: its lowest evaluation is kept as checkpoints/best.pt; null: none
 find_unused_parameters: false  # DDP: set true only for a variant with parameters unused by the loss
 check_ranks_every: 0  # DDP: every N steps assert all ranks hold identical weights (0: off)
 progress: true
-resume: false         # true: continue the run in out_dir from checkpoints/last.pt
+resume: false         # true: continue the run in out_dir from checkpoints/last.pt, step for step. Refused (naming
+                      # each field) unless the config equals the checkpoint's, except resume, extend, out_dir,
+                      # data.dir (the data is checked by its split id), progress, logger, ckpt_every,
+                      # check_ranks_every (num_threads counts: it changes float sums)
+extend: false         # with resume=true: continue to a new, larger `steps` budget; the warmup + cosine lr schedule
+                      # is re-stretched to the new total (from the checkpoint's step on, the lr a run planned with
+                      # the new steps would have there), so a finished run is not stuck at lr_final
 out_dir: null         # null: Hydra's run folder (runs/train/<date>/<time>)

@@ -3,7 +3,9 @@
 Every file retouch-rl writes (checkpoints, exports, metadata, tables, plots, videos) goes through
 ``atomic_path``: the writer fills a temporary file in the same folder, which is fsynced and then
 renamed over the target with one ``os.replace``. On any error the temporary file is removed and
-the target is left as it was.
+the target is left as it was. A kill (SIGKILL) skips that clean-up: the temp file it leaves is
+hidden (``.<stem>.<random><suffix>``), never read as the target, and removed by the next write of
+that name through :func:`remove_stale_temps`.
 """
 from __future__ import annotations
 
@@ -37,3 +39,17 @@ def write_text_atomic(path: str | Path, text: str, prefix: str | None = None) ->
     with atomic_path(path, prefix) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+
+def temp_name_pattern(path: Path) -> str:
+    """The glob of the temp files ``atomic_path`` makes for ``path`` (``.last.*.pt``)."""
+    return f".{path.stem}.*{path.suffix or '.tmp'}"
+
+
+def remove_stale_temps(path: str | Path) -> list[Path]:
+    """Remove the temp files a killed save of ``path`` left beside it; return them."""
+    path = Path(path)
+    stale = [p for p in path.parent.glob(temp_name_pattern(path)) if p.is_file()] if path.parent.is_dir() else []
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale

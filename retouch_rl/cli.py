@@ -138,7 +138,8 @@ def _run_dir_overrides(recipe: str, overrides: list[str]) -> list[str]:
 
 
 def _one_line_value_errors(recipe_main, name: str):
-    """Bad input raises ``ValueError`` (or ``FileNotFoundError``): report it in one line, exit status 2.
+    """Bad input raises ``ValueError``, ``FileNotFoundError`` or ``FileExistsError`` (a fresh run into
+    a folder that holds one): report it in one line, exit status 2.
 
     ``SystemExit`` passes through Hydra's job runner untouched. ``HYDRA_FULL_ERROR=1`` keeps the
     traceback instead.
@@ -148,7 +149,7 @@ def _one_line_value_errors(recipe_main, name: str):
     def run(cfg):
         try:
             return recipe_main(cfg)
-        except (ValueError, FileNotFoundError) as err:
+        except (ValueError, FileNotFoundError, FileExistsError) as err:
             if os.environ.get("HYDRA_FULL_ERROR") == "1":
                 raise
             print(f"retouch-rl {name}: {' '.join(str(err).split())}", file=sys.stderr)

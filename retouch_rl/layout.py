@@ -11,6 +11,7 @@ sensor output to this order.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -81,7 +82,18 @@ class TactileLayout:
         return pos.float()
 
     def validate(self) -> None:
-        """Every taxel in exactly one patch, no patch empty, every finger mapped."""
+        """A positive grid and pitch, distinct finger and patch names, every taxel in exactly one
+        patch, no patch empty, every finger mapped."""
+        if len(self.grid) != 2 or not all(isinstance(g, int) and g >= 1 for g in self.grid):
+            raise ValueError(f"layout {self.name!r}: grid: expected (rows, cols), two integers >= 1, got {list(self.grid)}")
+        if len(self.pitch_mm) != 2 or not all(math.isfinite(x) and x > 0 for x in self.pitch_mm):
+            raise ValueError(f"layout {self.name!r}: pitch_mm: expected (row, col), two finite numbers > 0 mm, got {list(self.pitch_mm)}")
+        for what, names in (("fingers", self.fingers), ("patches", self.patches)):
+            if not names or not all(isinstance(x, str) and x for x in names):
+                raise ValueError(f"layout {self.name!r}: {what}: expected a non-empty list of names, got {list(names)}")
+            dup = sorted({x for x in names if names.count(x) > 1})
+            if dup:
+                raise ValueError(f"layout {self.name!r}: {what}: duplicate names {dup}; each must be distinct")
         n = self.grid[0] * self.grid[1]
         if len(self.finger_maps) != len(self.fingers):
             raise ValueError(
@@ -121,30 +133,53 @@ class TactileLayout:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TactileLayout":
+        if not isinstance(d, dict):
+            raise ValueError(f"tactile layout: expected a mapping, got {type(d).__name__}")
         required = ("name", "fingers", "grid", "pitch_mm", "patch_maps", "finger_maps")
         missing = [k for k in required if k not in d]
         if missing:
             raise ValueError(f"tactile layout: missing keys {missing}; required {list(required)}")
-        maps = {k: tuple(int(i) for i in (_parse_grid(v) if isinstance(v, str) else v)) for k, v in d["patch_maps"].items()}
+        name = str(d["name"])
+        grid = _pair(d["grid"], int, "grid", name)
+        if not isinstance(d["patch_maps"], dict):
+            raise ValueError(f"layout {name!r}: patch_maps: expected a mapping of map name -> taxel patch ids or letter rows")
+        maps = {str(k): _patch_map(v, grid, f"layout {name!r}: patch map {k!r}") for k, v in d["patch_maps"].items()}
         return cls(
-            name=str(d["name"]),
-            fingers=tuple(d["fingers"]),
-            grid=(int(d["grid"][0]), int(d["grid"][1])),
-            pitch_mm=(float(d["pitch_mm"][0]), float(d["pitch_mm"][1])),
+            name=name,
+            fingers=_names(d["fingers"], "fingers", name),
+            grid=grid,
+            pitch_mm=_pair(d["pitch_mm"], float, "pitch_mm", name),
             patch_maps=maps,
-            finger_maps=tuple(d["finger_maps"]),
-            patches=tuple(d.get("patches", PATCHES)),
+            finger_maps=_names(d["finger_maps"], "finger_maps", name),
+            patches=_names(d.get("patches", PATCHES), "patches", name),
         )
 
     @classmethod
     def from_file(cls, path: str | Path) -> "TactileLayout":
-        """Load a layout from ``.yaml``/``.yml`` or ``.json``."""
+        """Load a layout from ``.yaml``/``.yml`` or ``.json``; every error names the file."""
         path = Path(path)
-        text = path.read_text()
-        d = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        try:
+            text = path.read_text()
+            d = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+        except FileNotFoundError:
+            raise ValueError(f"{path}: tactile layout file does not exist") from None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, yaml.YAMLError) as e:
+            raise ValueError(f"{path}: not a readable {'JSON' if path.suffix == '.json' else 'YAML'} tactile layout ({' '.join(str(e).split())})") from None
         if not isinstance(d, dict):
             raise ValueError(f"{path}: expected a mapping at the top level of a tactile layout")
-        return cls.from_dict(d)
+        try:
+            return cls.from_dict(d)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
+
+    def difference(self, other: "TactileLayout") -> str:
+        """What tells two layouts apart, in one line: their names and fingerprints, and the
+        fields whose content differs (two layouts may share a name, not their content)."""
+        mine, theirs = self.to_dict(), other.to_dict()
+        fields = [k for k in mine if mine[k] != theirs[k] and k != "name"]
+        name = f"name {self.name!r} vs {other.name!r}" if self.name != other.name else f"both named {self.name!r}"
+        what = f"differing fields {fields}" if fields else "no field differs"
+        return f"{name}, fingerprint {self.fingerprint()} vs {other.fingerprint()}, {what}"
 
     def fingerprint(self) -> str:
         """A short, stable identifier of the layout's content, stored with data and checkpoints."""
@@ -153,11 +188,42 @@ class TactileLayout:
         return hashlib.sha1(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
 
 
-def _parse_grid(text: str) -> list[int]:
+def _pair(value, kind, key: str, name: str) -> tuple:
+    """``[a, b]`` as two ``kind`` numbers; a grid must hold whole numbers."""
+    try:
+        a, b = value
+        out = (kind(a), kind(b))
+        ok = kind is float or all(float(x) == y for x, y in zip((a, b), out))
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok or any(isinstance(x, bool) for x in (value if isinstance(value, (list, tuple)) else [])):
+        raise ValueError(f"layout {name!r}: {key}: expected two {'integers' if kind is int else 'numbers'}, got {value!r}")
+    return out
+
+
+def _names(value, key: str, name: str) -> tuple[str, ...]:
+    if not isinstance(value, (list, tuple)) or not all(isinstance(x, str) for x in value):
+        raise ValueError(f"layout {name!r}: {key}: expected a list of names, got {value!r}")
+    return tuple(value)
+
+
+def _patch_map(value, grid: tuple[int, int], where: str) -> tuple[int, ...]:
+    if isinstance(value, str):
+        return tuple(_parse_grid(value, grid, where))
+    if not isinstance(value, (list, tuple)) or not all(isinstance(i, int) and not isinstance(i, bool) for i in value):
+        raise ValueError(f"{where}: expected a list of patch ids or rows of patch letters, got {value!r}"[:300])
+    return tuple(value)
+
+
+def _parse_grid(text: str, grid: tuple[int, int] | None = None, where: str = "tactile layout") -> list[int]:
     """A patch map written as rows of patch letters (t c b l r), one string row per grid row."""
     letters = {p[0]: i for i, p in enumerate(PATCHES)}
+    rows = text.split()
+    if grid is not None and (len(rows) != grid[0] or any(len(r) != grid[1] for r in rows)):
+        shape = f"{len(rows)} rows of lengths {sorted({len(r) for r in rows})}"
+        raise ValueError(f"{where}: expected {grid[0]} rows of {grid[1]} patch letters (the grid), got {shape}")
     out = []
-    for ch in "".join(text.split()):
+    for ch in "".join(rows):
         if ch not in letters:
             raise ValueError(f"tactile layout: unknown patch letter {ch!r}; expected one of {sorted(letters)}")
         out.append(letters[ch])

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import random
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,17 +38,32 @@ def test_checkpoint_loads_with_weights_only(tmp_path):
     torch.load(path, weights_only=True)  # the strict loader accepts it on its own
 
 
-def test_write_is_atomic_when_interrupted(tmp_path):
+def test_write_is_atomic_when_interrupted(tmp_path, monkeypatch):
     path = save_checkpoint(tmp_path / "last.pt", {"step": 1, **IDENTITY})
+    real_save = torch.save
 
-    class Unpicklable:
-        def __reduce__(self):
-            raise KeyboardInterrupt("killed mid-write")
+    def killed_mid_write(obj, f):
+        real_save(obj, f)
+        Path(f).write_bytes(Path(f).read_bytes()[:50])  # half a file on disk, then the interrupt
+        raise KeyboardInterrupt("killed mid-write")
 
+    monkeypatch.setattr(torch, "save", killed_mid_write)
     with pytest.raises(KeyboardInterrupt):
-        save_checkpoint(path, {"step": 2, "boom": Unpicklable(), **IDENTITY})
+        save_checkpoint(path, {"step": 2, **IDENTITY})
+    monkeypatch.setattr(torch, "save", real_save)
     assert load_checkpoint(path)["step"] == 1
     assert [p.name for p in tmp_path.iterdir()] == ["last.pt"]  # no temp file left behind
+
+
+def test_an_object_that_is_not_plain_data_is_refused_before_writing(tmp_path):
+    path = save_checkpoint(tmp_path / "last.pt", {"step": 1, **IDENTITY})
+
+    class Opaque:
+        pass
+
+    with pytest.raises(TypeError, match="cannot hash a Opaque"):
+        save_checkpoint(path, {"step": 2, "boom": Opaque(), **IDENTITY})
+    assert load_checkpoint(path)["step"] == 1 and [p.name for p in tmp_path.iterdir()] == ["last.pt"]
 
 
 @pytest.mark.parametrize("field, value, message", [

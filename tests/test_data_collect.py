@@ -24,10 +24,10 @@ def collect_cfg(out, episodes, **kw):
         return compose("collect", overrides=over)
 
 
-def run_collect(out, episodes):
+def run_collect(out, episodes, **kw):
     from retouch_rl.recipes import collect
 
-    collect.main(collect_cfg(out, episodes))
+    collect.main(collect_cfg(out, episodes, **kw))
 
 
 @pytest.fixture(scope="module")
@@ -74,20 +74,117 @@ def test_collect_again_with_the_same_target_adds_nothing(collected):
     assert sorted(p.name for p in (collected / "episodes").iterdir()) == before
 
 
+def test_collect_after_losing_its_state_file_replays_nothing(collected, tmp_path):
+    import shutil
+
+    out = tmp_path / "d"
+    shutil.copytree(collected, out)
+    (out / "collect_state.json").unlink()  # deleted, or a dataset that came from import_lerobot
+    old_seeds = {e.seed for e in DemoDataset(out).episodes}
+    run_collect(out, 3)
+    ds = DemoDataset(out)
+    ds.verify()
+    assert len(ds) == 3
+    assert ds.episodes[2].seed not in old_seeds, "a run with no state file reused an earlier run's env seed"
+    assert len({e.files["tactile"]["crc32"] for e in ds.episodes}) == 3, "an episode was written twice"
+    assert json.loads((out / "collect_state.json").read_text())[f"{TASK}/standard"]["runs"] == 2
+
+
+def test_next_round_is_past_every_round_a_stored_seed_belongs_to():
+    from omegaconf import OmegaConf
+
+    from retouch_rl.envs.task import task_id
+    from retouch_rl.recipes.collect import next_round, round_seed
+
+    cfg = OmegaConf.create({"seed": 0, "setting": "standard"})
+    seed = lambda rnd, w: round_seed(0, task_id(TASK), "standard", rnd, w)  # noqa: E731
+    imported = [{"seed": seed(0, 0), "extra": {}}, {"seed": seed(1, 1), "extra": {}}]  # seeds, no run numbers
+    assert next_round(cfg, TASK, imported, None, workers=2) == 2
+    assert next_round(cfg, TASK, imported, None, workers=1) == 1  # round 1 worker 0's seed was never used
+    assert next_round(cfg, TASK, [{"seed": seed(0, 0), "extra": {"run": 4}}], None, workers=1) == 5
+    assert next_round(cfg, TASK, [], {"runs": 3}, workers=1) == 3
+    with pytest.raises(ValueError, match="collect_state.json: no record of the ButtonPress/standard runs, and 1 stored"):
+        next_round(cfg, TASK, [{"seed": None, "extra": {}}], None, workers=1)
+
+
+@pytest.mark.parametrize(
+    "override, named",
+    [("image_size=7", "image_size"), ("frames_per_batch=0", "frames_per_batch"), ("episodes=0", "episodes"),
+     ("episodes=two", "episodes"), ("num_workers=0", "num_workers"), ("max_attempts_factor=0", "max_attempts_factor"),
+     ("test_fraction=1.0", "test_fraction"), ("seed=-1", "seed"), ("task=NoSuchTask", "task"),
+     ("setting=bogus", "setting"), ("setting_params={heigth:0.06}", "unknown setting_params"),
+     ("sensor.noise_rel=-1", "noise_rel"), ("progress=maybe", "progress")],
+)
+def test_a_bad_config_fails_in_one_line_before_writing_anything(tmp_path, override, named):
+    from retouch_rl.recipes import collect
+
+    key, value = override.split("=", 1)
+    cfg = collect_cfg(tmp_path / "d", value, **{}) if key == "episodes" else collect_cfg(tmp_path / "d", 1, **{key: value})
+    with pytest.raises(ValueError) as err:
+        collect.main(cfg)
+    assert named in str(err.value) and "\n" not in str(err.value)
+    assert not (tmp_path / "d").exists(), "a refused collect left a folder that blocks the corrected rerun"
+
+
+def test_out_that_is_a_file_or_a_foreign_folder_is_refused_untouched(tmp_path):
+    from retouch_rl.recipes import collect
+
+    afile = tmp_path / "afile.txt"
+    afile.write_text("x")
+    with pytest.raises(ValueError, match="out: .*afile.txt is a file"):
+        collect.main(collect_cfg(afile, 1))
+    foreign = tmp_path / "home"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="out: .*home is a non-empty folder without meta.json"):
+        collect.main(collect_cfg(foreign, 1))
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"] and afile.read_text() == "x"
+
+
+def test_the_corrected_rerun_after_a_refused_one_collects(tmp_path):
+    from retouch_rl.recipes import collect
+
+    with pytest.raises(ValueError, match="image_size"):
+        collect.main(collect_cfg(tmp_path / "d", 1, image_size=7))
+    run_collect(tmp_path / "d", 1)
+    assert len(DemoDataset(tmp_path / "d")) == 1
+
+
 KILLED = textwrap.dedent(
     """
     import sys
     sys.path.insert(0, {tests!r})
     from test_data_collect import run_collect
-    run_collect(sys.argv[1], 4)
+    run_collect(sys.argv[1], 4, num_workers=2, frames_per_batch=40)
     """
 )
 
 
-def test_resume_after_a_kill_mid_collection(tmp_path):
+def _children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    out = []
+    for p in Path("/proc").iterdir():
+        try:
+            if p.name.isdigit() and int((p / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                out.append(int(p.name))
+        except (OSError, IndexError, ValueError):
+            continue
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_kill_mid_collection_leaves_no_worker_and_the_rerun_loses_or_duplicates_nothing(tmp_path):
     out = tmp_path / "d"
     env = {**os.environ, "RL_WARNINGS": "False"}
     proc = subprocess.Popen([sys.executable, "-c", KILLED.format(tests=str(Path(__file__).parent)), str(out)], env=env)
+    workers = []
     try:
         deadline = time.time() + 120
         while time.time() < deadline and proc.poll() is None:
@@ -95,19 +192,29 @@ def test_resume_after_a_kill_mid_collection(tmp_path):
                 break
             time.sleep(0.1)
         assert proc.poll() is None, "the collection finished before it could be killed"
+        workers = _children(proc.pid)
+        assert len(workers) >= 2  # the MultiSyncCollector's env processes
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait()
+    deadline = time.time() + 15
+    while time.time() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.2)
+    alive = [w for w in workers if _alive(w)]
+    for w in alive:
+        os.kill(w, signal.SIGKILL)
+    assert not alive, "collect workers outlived the killed collection"
     n_killed = len(DemoDataset(out))
     assert 1 <= n_killed < 4
+    killed_seeds = {e.seed for e in DemoDataset(out).episodes}
     run_collect(out, 4)
     ds = DemoDataset(out)
     ds.verify()
     assert len(ds) == 4
     crcs = [e.files["tactile"]["crc32"] for e in ds.episodes]
     assert len(set(crcs)) == 4, "a resumed run replayed an episode"
-    runs = {e.seed for e in ds.episodes}
-    assert len(runs) == 2  # episodes from the killed run and from the resumed run, each with its own seed
+    assert not {e.seed for e in ds.episodes[n_killed:]} & killed_seeds  # the resumed run drew its own seeds
+    assert not [p for p in (out / "episodes").iterdir() if not p.name.startswith("ep_")], "a temporary folder is left"
     assert json.loads((out / "collect_state.json").read_text())[f"{TASK}/standard"]["runs"] == 2
 
 

@@ -79,7 +79,8 @@ def test_delta_statistics_are_chunk_targets_minus_the_chunk_start_state(ds):
 
 def test_a_statistics_cache_without_delta_entries_is_recomputed(ds):
     path = ds.root / "stats.json"
-    old = {k: v for k, v in json.loads(path.read_text()).items() if not k.startswith("action_delta")}
+    # as the first version wrote it: no delta entries, no sha256
+    old = {k: v for k, v in json.loads(path.read_text()).items() if not k.startswith("action_delta") and k != "sha256"}
     path.write_text(json.dumps(old))
     fresh = DemoDataset(ds.root).stats
     np.testing.assert_allclose(fresh.action_delta_std, ds.stats.action_delta_std)
@@ -121,17 +122,22 @@ def test_layout_mismatch_is_rejected(ds):
     d = builtin_layout().to_dict()
     d["name"] = "other_hand"
     d["patch_maps"]["T16"] = list(reversed(d["patch_maps"]["T16"]))
-    with pytest.raises(ValueError, match=r"meta.json: the dataset's tactile layout .* differs from the model's layout 'other_hand'"):
+    with pytest.raises(ValueError, match=r"meta.json: the dataset's tactile layout differs from the model's: "
+                                         r"name 'retouch_sim_hand' vs 'other_hand', fingerprint \w+ vs \w+, differing fields \['patch_maps'\]"):
+        DemoDataset(ds.root, layout=TactileLayout.from_dict(d))
+    d["name"] = "retouch_sim_hand"  # same name, other content: the message says which field differs
+    with pytest.raises(ValueError, match=r"both named 'retouch_sim_hand', fingerprint \w+ vs \w+, differing fields \['patch_maps'\]"):
         DemoDataset(ds.root, layout=TactileLayout.from_dict(d))
     DemoDataset(ds.root, layout=builtin_layout())
 
 
-def test_nan_in_stored_taxels_names_the_episode(ds):
+def test_nan_in_stored_taxels_names_the_episode(ds, record_crc):
     e = ds.split.test[0]  # even a held-out episode is checked
     ep = ds.episodes[e]
     mm = np.memmap(ep.path / "tactile.memmap", dtype="float32", mode="r+", shape=(ep.length, 5, 120, 3))
     mm[0, 1, 2, 0] = np.nan
     mm.flush()
+    record_crc(ep.path, "tactile")  # as another writer would store it: the crc32 matches, only the NaN check finds it
     (ds.root / "stats.json").unlink()
     with pytest.raises(ValueError, match=rf"ep_{e:06d}/tactile.memmap: 1 NaN/inf values in stored tactile"):
         DemoDataset(ds.root).stats

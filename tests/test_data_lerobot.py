@@ -70,6 +70,7 @@ def test_import_rejects_a_wrong_tactile_shape(exported, tmp_path):
     (bad / "meta").mkdir(parents=True)
     info = json.loads((out / "meta" / "info.json").read_text())
     info["features"]["observation.tactile"]["shape"] = [5, 16, 3]
+    del info["retouch_rl"]["checksums"]  # a hand-made folder: no checksums
     (bad / "meta" / "info.json").write_text(json.dumps(info))
     with pytest.raises(ValueError, match=r"info.json: feature 'observation.tactile' has shape \[5, 16, 3\], expected \[5, 120, 3\]"):
         import_lerobot(bad, tmp_path / "dst")
@@ -113,6 +114,7 @@ def test_a_recording_without_retouch_metadata_imports_with_defaults(exported, tm
     info = json.loads((plain / "meta" / "info.json").read_text())
     del info["retouch_rl"]
     (plain / "meta" / "info.json").write_text(json.dumps(info))
+    (plain / "meta" / "retouch_rl_checksums.json").unlink()
     for f in (plain / "meta" / "episodes").rglob("*.parquet"):
         t = pq.read_table(f)
         pq.write_table(t.select([c for c in t.column_names if not c.startswith("retouch_rl/")]), f)

@@ -129,13 +129,14 @@ def test_empty_split_is_rejected(tmp_path):
         make_window_loader(ds, "test")
 
 
-def test_nan_in_a_stored_window_names_the_file(tmp_path):
+def test_nan_in_a_stored_window_names_the_file(tmp_path, record_crc):
     ds = write_synthetic_dataset(tmp_path / "d", num_episodes=3, image_size=8, min_length=5, max_length=5)
     e = ds.split.train[0]
     path = ds.episodes[e].path / "action.memmap"
     mm = np.memmap(path, dtype="float32", mode="r+", shape=(5, 18))
     mm[2, 3] = np.nan
     mm.flush()
+    record_crc(ds.episodes[e].path, "action")  # stored so by another writer: only the NaN check finds it
     loader = make_window_loader(DemoDataset(tmp_path / "d"), batch_size=4, augment=False, mode="epoch", shuffle=False)
     with pytest.raises(ValueError, match="action.memmap: NaN"):
         list(loader)

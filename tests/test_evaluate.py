@@ -230,3 +230,50 @@ def test_quickstart_cli_runs_every_stage_at_tiny_size_into_its_own_run_folder_an
         text = (folder / "quickstart_scores.md").read_text()
         assert "| tiny-blocking | standard |" in text and "| tiny-no_intra_chunk | standard |" in text
         assert (folder / "train" / "policy.safetensors" / "model.safetensors").is_file()
+
+@pytest.mark.parametrize("override, field", [("max_steps=-5", "max_steps"), ("rollouts=0", "rollouts"),
+                                             ("videos=-1", "videos"), ("seed=-2", "seed")])
+def test_evaluate_refuses_a_bad_number_before_loading_or_writing(tmp_path, override, field):
+    from retouch_rl.recipes import evaluate as evaluate_recipe
+
+    with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
+        cfg = compose("evaluate", overrides=["policy=expert", "tasks=ButtonPress", f"out_dir={tmp_path / 'out'}", override])
+    with pytest.raises(ValueError, match=rf"{field}: expected an integer"):
+        evaluate_recipe.main(cfg)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_run_folder_never_yields_a_hidden_temp_file(trained, tmp_path):
+    import os
+    import shutil
+    import time
+
+    root, _, policy = trained
+    run = tmp_path / "run"
+    shutil.copytree(root / "run", run)
+    temp = run / "checkpoints" / ".last.k1ll3d.pt"  # what a SIGKILL during a save leaves
+    temp.write_bytes((run / "checkpoints" / "last.pt").read_bytes()[:1000])
+    later = time.time() + 10
+    os.utime(temp, (later, later))  # the newest file in the folder
+    loaded = load_policy(run)
+    assert all(torch.equal(v, policy.state_dict()[k]) for k, v in loaded.state_dict().items())
+
+
+@pytest.mark.parametrize("damage", ["truncated", "pickle", "mismatch"])
+def test_evaluate_names_the_checkpoint_it_cannot_load_in_one_line(trained, tmp_path, damage):
+    from retouch_rl.training.checkpoint import load_checkpoint
+
+    root, _, _ = trained
+    last = root / "run" / "checkpoints" / "last.pt"
+    bad = tmp_path / f"{damage}.pt"
+    if damage == "truncated":
+        bad.write_bytes(last.read_bytes()[: len(last.read_bytes()) // 2])
+    elif damage == "pickle":
+        torch.save({"version": 2, "model": np.random.default_rng(0)}, bad)  # needs full unpickling
+    else:
+        ckpt = load_checkpoint(last)
+        ckpt["model"]["no_such.weight"] = ckpt["model"].pop(next(iter(ckpt["model"])))
+        save_checkpoint(bad, ckpt)
+    with pytest.raises(ValueError, match=rf"{damage}\.pt") as err:
+        load_policy(bad)
+    assert "\n" not in str(err.value)

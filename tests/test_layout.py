@@ -52,7 +52,19 @@ def layout_dict(**changes) -> dict:
 @pytest.mark.parametrize(
     "changes, message",
     [
-        ({"patch_maps": {"M": "ttcbb\nllcr"}}, "has 9 taxels, expected 10"),
+        ({"patch_maps": {"M": [0, 0, 1, 2, 2, 3, 3, 1, 4]}}, "has 9 taxels, expected 10"),
+        ({"patch_maps": {"M": "ttcbb\nllcr"}}, r"expected 2 rows of 5 patch letters \(the grid\), got 2 rows of lengths \[4, 5\]"),
+        ({"patch_maps": {"M": "ttcbbllcrr"}}, "expected 2 rows of 5 patch letters"),
+        ({"grid": [-2, -5], "patch_maps": {"M": [0, 1, 2, 3, 4, 0, 1, 2, 3, 4]}}, r"grid: expected \(rows, cols\), two integers >= 1, got \[-2, -5\]"),
+        ({"grid": [0, 5], "patch_maps": {"M": []}}, "grid: expected"),
+        ({"grid": [2.5, 4]}, "grid: expected two integers"),
+        ({"pitch_mm": [float("nan"), 1.0]}, r"pitch_mm: expected \(row, col\), two finite numbers > 0"),
+        ({"pitch_mm": [1.0, float("inf")]}, "pitch_mm: expected"),
+        ({"pitch_mm": [0.0, 1.0]}, "pitch_mm: expected"),
+        ({"pitch_mm": "wide"}, "pitch_mm: expected two numbers"),
+        ({"fingers": ["a", "a"]}, r"fingers: duplicate names \['a'\]"),
+        ({"patches": ["tip", "tip", "base", "left", "right"]}, r"patches: duplicate names \['tip'\]"),
+        ({"fingers": "ab"}, "fingers: expected a list of names"),
         ({"patch_maps": {"M": "ttcbb\nttcbb"}}, "leaves patches \\['left', 'right'\\] empty"),
         ({"patch_maps": {"M": "ttcbb\nllcrx"}}, "unknown patch letter 'x'"),
         ({"patch_maps": {"M": [0, 1, 2, 3, 4, 0, 1, 2, 3, 7]}}, "patch ids \\[7\\]"),
@@ -63,6 +75,35 @@ def layout_dict(**changes) -> dict:
 def test_invalid_layouts_are_value_errors_that_say_why(changes, message):
     with pytest.raises(ValueError, match=message):
         TactileLayout.from_dict(layout_dict(**changes))
+
+
+@pytest.mark.parametrize(
+    "suffix, text",
+    [(".yaml", "name: [unclosed\n  fingers: {"), (".json", '{"name": "x", "fingers": '), (".yaml", "- just\n- a list\n"),
+     (".yaml", "name: h\nfingers: [a, a]\ngrid: [2, 5]\npitch_mm: [1, 1]\npatch_maps: {M: [0,1,2,3,4,0,1,2,3,4]}\nfinger_maps: [M, M]\n")],
+    ids=["malformed-yaml", "malformed-json", "not-a-mapping", "invalid-content"],
+)
+def test_a_bad_layout_file_is_one_value_error_naming_the_file(tmp_path, suffix, text):
+    path = tmp_path / f"bad{suffix}"
+    path.write_text(text)
+    with pytest.raises(ValueError) as err:
+        TactileLayout.from_file(path)
+    assert str(err.value).startswith(f"{path}: ") and "\n" not in str(err.value)
+
+
+def test_a_missing_layout_file_is_a_value_error_naming_it(tmp_path):
+    with pytest.raises(ValueError, match="nope.yaml: tactile layout file does not exist"):
+        TactileLayout.from_file(tmp_path / "nope.yaml")
+
+
+def test_layout_difference_says_what_differs_not_the_same_name_twice():
+    a = TactileLayout.from_dict(layout_dict())
+    b = TactileLayout.from_dict(layout_dict(pitch_mm=[1.0, 2.0]))
+    text = a.difference(b)
+    assert "both named 'test_hand'" in text and "['pitch_mm']" in text
+    assert a.fingerprint() in text and b.fingerprint() in text and text.count("test_hand") == 1
+    c = TactileLayout.from_dict(layout_dict(name="other"))
+    assert "name 'test_hand' vs 'other'" in a.difference(c) and "no field differs" in a.difference(c)
 
 
 def test_missing_layout_keys_are_named():

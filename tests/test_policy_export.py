@@ -8,6 +8,7 @@ from safetensors.torch import load_file
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy, example_inputs
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
+from retouch_rl.integrity import IntegrityError, seal_json
 
 
 def _stats():
@@ -106,8 +107,8 @@ def test_load_rejects_another_layout(exported, tmp_path):
     meta = json.loads((path / "config.json").read_text())
     meta["layout_fingerprint"] = "0" * 16
     del meta["layout_spec"]
-    (tmp_path / "config.json").write_text(json.dumps(meta))
     (tmp_path / "model.safetensors").write_bytes((path / "model.safetensors").read_bytes())
+    (tmp_path / "config.json").write_text(json.dumps(seal_json(meta, {"model.safetensors": tmp_path / "model.safetensors"})))
     with pytest.raises(ValueError, match="layout"):
         ReTouchPolicy.load_deployable(tmp_path, builtin_layout())
 
@@ -133,3 +134,80 @@ def test_export_carries_its_tactile_layout(tmp_path):
     policy = ReTouchPolicy(PolicyConfig.preset("tiny"), layout=other)
     loaded = ReTouchPolicy.load_deployable(policy.export_deployable(tmp_path / "p"))
     assert loaded.layout.fingerprint() == other.fingerprint() != builtin_layout().fingerprint()
+
+
+def test_export_carries_the_sha256_of_its_weights_and_its_config(exported):
+    _, path = exported
+    meta = json.loads((path / "config.json").read_text())
+    import hashlib
+
+    assert meta["files_sha256"]["model.safetensors"] == hashlib.sha256((path / "model.safetensors").read_bytes()).hexdigest()
+    assert len(meta["sha256"]) == 64
+
+
+def test_flipped_weights_that_still_decode_are_refused_naming_the_file(exported, tmp_path):
+    import shutil
+
+    _, path = exported
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    blob = bytearray((bad / "model.safetensors").read_bytes())
+    blob[-3] ^= 0x01  # the lowest mantissa bit of the last float: still a finite weight
+    (bad / "model.safetensors").write_bytes(bytes(blob))
+    with pytest.raises(IntegrityError, match=r"model\.safetensors: sha256 does not match"):
+        ReTouchPolicy.load_deployable(bad)
+
+
+def test_an_edited_number_in_config_json_is_refused(exported, tmp_path):
+    import shutil
+
+    _, path = exported
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    meta = json.loads((bad / "config.json").read_text())
+    meta["config"]["flow_steps"] += 1
+    (bad / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(IntegrityError, match=r"config\.json: content does not match"):
+        ReTouchPolicy.load_deployable(bad)
+
+
+def test_an_export_written_before_checksums_loads_with_a_warning(exported, tmp_path):
+    import shutil
+
+    _, path = exported
+    old = tmp_path / "old"
+    shutil.copytree(path, old)
+    meta = json.loads((old / "config.json").read_text())
+    meta = {k: v for k, v in meta.items() if k not in ("sha256", "files_sha256")}
+    (old / "config.json").write_text(json.dumps(meta))
+    with pytest.warns(UserWarning, match="no sha256"):
+        ReTouchPolicy.load_deployable(old)
+
+
+def test_weights_of_another_model_are_one_line_naming_the_file_and_keys(exported, tmp_path):
+    import shutil
+
+    from safetensors.torch import save_file
+
+    _, path = exported
+    bad = tmp_path / "bad"
+    shutil.copytree(path, bad)
+    tensors = load_file(str(bad / "model.safetensors"))
+    first = sorted(tensors)[0]
+    tensors["no_such.weight"] = tensors.pop(first)
+    save_file(tensors, str(bad / "model.safetensors"))
+    meta = json.loads((bad / "config.json").read_text())
+    (bad / "config.json").write_text(json.dumps(seal_json(meta, {"model.safetensors": bad / "model.safetensors"})))
+    with pytest.raises(ValueError, match=rf"model\.safetensors: weights do not fit.*missing 1 \(first: {first}\).*"
+                                         r"unexpected 1 \(first: no_such\.weight\)") as err:
+        ReTouchPolicy.load_deployable(bad)
+    assert "\n" not in str(err.value)
+
+
+def test_a_reexport_removes_the_temp_files_a_killed_export_left(exported, tmp_path):
+    policy, _ = exported
+    out = policy.export_deployable(tmp_path / "p")
+    (out / ".model.k1ll3d.safetensors").write_bytes(b"half")
+    (out / ".config.k1ll3d.json").write_text("{")
+    policy.export_deployable(out)
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "model.safetensors"]

@@ -14,7 +14,6 @@ from retouch_rl.data.synthetic import write_synthetic_dataset
 from retouch_rl.recipes import pretrain_tpe, train
 from retouch_rl.schema import HISTORY, HORIZON, Keys
 from retouch_rl.training.tpe_frames import TPEFrameLoader
-from retouch_rl.training.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +55,7 @@ def test_ranks_draw_disjoint_shards_of_the_global_batch(data_dir):
     assert np.array_equal(np.concatenate([s.batch(5) for s in shards]), sampler_whole.batch(5))
 
 
-def test_nan_in_stored_tactile_names_the_episode(tmp_path):
+def test_nan_in_stored_tactile_names_the_episode(tmp_path, record_crc):
     from retouch_rl.data import format as fmt
 
     ds = write_synthetic_dataset(tmp_path, num_episodes=4, min_length=5, max_length=5, image_size=16)
@@ -64,8 +63,9 @@ def test_nan_in_stored_tactile_names_the_episode(tmp_path):
     stored = np.memmap(fmt.field_file(ep.path, "tactile"), dtype=np.float32, mode="r+")
     stored[:] = np.nan  # every frame of that episode
     stored.flush()
+    record_crc(ep.path, "tactile")  # as another writer would store it: only the NaN check finds it
     loader = TPEFrameLoader(DemoDataset(tmp_path), batch_size=16, seed=0)
-    with pytest.raises(ValueError, match=f"NaN/inf in stored tactile of episode {ep.index}"):
+    with pytest.raises(ValueError, match=rf"NaN/inf in stored tactile of episode {ep.index}"):
         for k in range(20):
             loader.get_batch(k)
 
@@ -101,20 +101,13 @@ def test_single_head_variant_trains(data_dir, tmp_path):
     assert diag["heads"] == "single_head" and 0.0 <= diag["contact_f1"] <= 1.0
 
 
-def test_pretraining_resume_matches_uninterrupted_run(data_dir, tmp_path, monkeypatch):
+def test_pretraining_resume_matches_uninterrupted_run(data_dir, tmp_path, interrupt_at):
     args = ("steps=6", "batch_size=4", "ckpt_every=3", "eval_every=3")
     pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path / "full", *args))
-    step = Trainer.train_step
-
-    def killed_at_4(self):
-        if self.step == 4:
-            raise KeyboardInterrupt("killed")
-        return step(self)
-
-    monkeypatch.setattr(Trainer, "train_step", killed_at_4)
+    interrupt_at(4)
     with pytest.raises(KeyboardInterrupt):
         pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path / "part", *args))
-    monkeypatch.setattr(Trainer, "train_step", step)
+    interrupt_at(None)
     pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path / "part", *args, "resume=true"))
     a, b = (torch.load(tmp_path / r / "checkpoints" / "final.pt", weights_only=True) for r in ("full", "part"))
     drop = lambda h: {k: v for k, v in h.items() if not k.startswith("time/")}  # noqa: E731
@@ -123,3 +116,45 @@ def test_pretraining_resume_matches_uninterrupted_run(data_dir, tmp_path, monkey
         assert torch.equal(v, b["history"][k]), k
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), k
+
+
+def test_pretraining_resume_with_another_config_is_refused_and_writes_nothing(data_dir, tmp_path):
+    import hashlib
+
+    from retouch_rl.training.checkpoint import CheckpointMismatchError
+
+    run = tmp_path / "run"
+    pretrain_tpe.main(config("pretrain_tpe", data_dir, run, "steps=2", "batch_size=4", "ckpt_every=2", "eval_every=0"))
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in run.rglob("*") if p.is_file()}
+    with pytest.raises(CheckpointMismatchError, match=r"batch_size: checkpoint 4 vs this run 8"):
+        pretrain_tpe.main(config("pretrain_tpe", data_dir, run, "steps=2", "batch_size=8", "ckpt_every=2",
+                                 "eval_every=0", "resume=true"))
+    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in run.rglob("*") if p.is_file()} == before
+
+
+@pytest.mark.parametrize("override, field", [("optim.grad_clip=-1", "optim.grad_clip"), ("eval_batches=0", "eval_batches"),
+                                             ("log_every=0", "log_every"), ("frames.future=0", "frames.future")])
+def test_pretraining_bad_values_are_refused_before_any_write(data_dir, tmp_path, override, field):
+    with pytest.raises(ValueError, match=field):
+        pretrain_tpe.main(config("pretrain_tpe", data_dir, tmp_path / "run", "steps=2", override))
+    assert not (tmp_path / "run").exists()
+
+
+def test_the_exported_encoder_carries_a_sha256_that_a_flipped_weight_fails(data_dir, tmp_path):
+    from safetensors import safe_open
+
+    from retouch_rl.modules.action_expert import tpe_config
+    from retouch_rl.modules.configuration import PolicyConfig
+    from retouch_rl.modules.policy import ReTouchPolicy
+    from retouch_rl.objectives.tpe_pretraining import TPEPretrainLoss
+    from retouch_rl.integrity import IntegrityError
+
+    path = TPEPretrainLoss.build(tpe_config(PolicyConfig.preset("tiny"))).export_encoder(tmp_path / "e.safetensors")
+    with safe_open(str(path), framework="pt") as fh:
+        assert len(fh.metadata()["sha256"]) == 64
+    ReTouchPolicy(PolicyConfig.preset("tiny")).load_pretrained_tpe(path)  # verifies
+    blob = bytearray(path.read_bytes())
+    blob[-2] ^= 0x01  # a low bit of the last float: still finite
+    path.write_bytes(bytes(blob))
+    with pytest.raises(IntegrityError, match=r"e\.safetensors: tensors do not match the sha256"):
+        ReTouchPolicy(PolicyConfig.preset("tiny")).load_pretrained_tpe(path)

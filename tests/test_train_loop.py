@@ -208,7 +208,7 @@ def test_snapshots_every_n_steps_and_at_the_end_and_minutes_carry_over_a_resume(
     save_checkpoint(last, {**ckpt, "minutes": 5.0})  # as if the first part had run five minutes
     resumed = make_trainer(tmp_path, total=10, ckpt_every=4)
     resumed.cfg.snapshot_every, resumed.snapshot = 3, lambda step, minutes: seen.append((step, minutes))
-    resumed.resume()
+    resumed.resume(extend=True)  # 8 -> 10 steps
     assert 5.0 <= resumed.minutes() < 5.5
     resumed.run()
     assert seen[3][0] == 9 and seen[4][0] == 10 and seen[3][1] >= 5.0  # the resumed clock goes on from 5 min

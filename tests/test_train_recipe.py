@@ -12,7 +12,6 @@ from retouch_rl.modules.tactile_encoder import TactilePatchEncoder, TPEConfig
 from retouch_rl.recipes import train
 from retouch_rl.training.checkpoint import CheckpointMismatchError
 from retouch_rl.training.nan_guard import NonFiniteLossError
-from retouch_rl.training.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -49,20 +48,13 @@ def test_tiny_run_losses_fall_and_writes_its_outputs(data_dir, tmp_path):
     assert ckpt["split_id"] and ckpt["layout"] and ckpt["model_config"]["name"] == "tiny"
 
 
-def test_resume_matches_uninterrupted_run(data_dir, tmp_path, monkeypatch):
+def test_resume_matches_uninterrupted_run(data_dir, tmp_path, interrupt_at):
     overrides = ("ema.enabled=true", "freeze_tpe_steps=3")
     train.main(config(data_dir, tmp_path / "full", *overrides))
-    step = Trainer.train_step
-
-    def killed_at_6(self):
-        if self.step == 6:
-            raise KeyboardInterrupt("killed")
-        return step(self)
-
-    monkeypatch.setattr(Trainer, "train_step", killed_at_6)
+    interrupt_at(6)
     with pytest.raises(KeyboardInterrupt):
         train.main(config(data_dir, tmp_path / "part", *overrides))
-    monkeypatch.setattr(Trainer, "train_step", step)
+    interrupt_at(None)
     assert torch.load(tmp_path / "part" / "checkpoints" / "last.pt", weights_only=True)["step"] == 4
     train.main(config(data_dir, tmp_path / "part", *overrides, "resume=true"))
     full, a = history(tmp_path / "full")

@@ -6,4 +6,4 @@ warmup_steps: 5
 weight_decay: 0.0
 betas: [0.9, 0.95]
 eps: 1.0e-8
-grad_clip: 1.0
+grad_clip: 1.0        # max gradient norm, a finite number > 0 (there is no off)

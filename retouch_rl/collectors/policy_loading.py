@@ -7,16 +7,19 @@
 - a training checkpoint file (``torch.save`` of plain tensors, read with ``weights_only=True``),
   which also holds the HAE and the projector the refinement diagnostic needs; its EMA weights are
   used when it has them, as the train recipe's export does;
-- a train run folder, which is searched for one of the above.
+- a train run folder, which is searched for one of the above (hidden files, such as the temp
+  file a killed save leaves, are never picked).
+
+Every file is checked against its stored sha256; every failure is one ``ValueError`` naming it.
 """
 from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
+from retouch_rl.integrity import load_state_checked
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.training.checkpoint import CheckpointMismatchError, load_checkpoint
 
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 
@@ -27,7 +30,8 @@ def _is_export(path: Path) -> bool:
 
 def _find_in_run(run: Path, training: bool) -> Path | None:
     """The newest training checkpoint in a run folder, or (deploy only) its export."""
-    files = sorted((p for p in run.rglob("*") if p.suffix in CHECKPOINT_SUFFIXES and p.is_file()),
+    files = sorted((p for p in run.rglob("*") if p.suffix in CHECKPOINT_SUFFIXES and p.is_file()
+                    and not any(part.startswith(".") for part in p.relative_to(run).parts)),
                    key=lambda p: p.stat().st_mtime)
     if not training and _is_export(run / "policy.safetensors"):
         return run / "policy.safetensors"
@@ -36,13 +40,17 @@ def _find_in_run(run: Path, training: bool) -> Path | None:
 
 def load_training_checkpoint(path: Path) -> ReTouchPolicy:
     """The full policy (with HAE and projector) from a training checkpoint file."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(ckpt, dict) or "model" not in ckpt or "model_config" not in ckpt:
-        raise ValueError(f"checkpoint {path}: not a training checkpoint (expected 'model' and 'model_config')")
-    policy = ReTouchPolicy(PolicyConfig.from_stored(ckpt["model_config"]))
+    ckpt = load_checkpoint(path)
+    if not isinstance(ckpt.get("model"), dict) or not isinstance(ckpt.get("model_config"), dict):
+        raise CheckpointMismatchError(f"checkpoint {path}: not a policy training checkpoint "
+                                      "(expected 'model' and 'model_config')")
+    try:
+        policy = ReTouchPolicy(PolicyConfig.from_stored(ckpt["model_config"]))
+    except (TypeError, ValueError) as e:
+        raise CheckpointMismatchError(f"checkpoint {path}: its model_config does not build a policy ({e})") from e
     ema = ckpt.get("ema") or {}
     weights = ema.get("shadow") if isinstance(ema, dict) and ema.get("shadow") else ckpt["model"]
-    policy.load_state_dict(weights, strict=True)
+    load_state_checked(policy, weights, path)
     return policy.eval()
 
 

@@ -1,10 +1,13 @@
 """``DemoDataset``: a memory-mapped demonstration folder with its metadata, split and statistics.
 
 Opening a dataset reads only JSON and checks every episode file's size; the arrays are mapped
-lazily (``np.memmap``) and never loaded whole. Bad input raises ``ValueError`` naming the file:
-a truncated or corrupt episode, a schema-version mismatch, a tactile layout that differs from the
-model's, NaN in stored taxels/actions/proprio (found by ``verify`` and by the statistics pass),
-a stale split.
+lazily (``np.memmap``) and never loaded whole. The first time a process maps an episode its
+files' crc32 are checked (one read of the episode), so corrupt bytes fail the first use, in
+training too, not only ``verify``. Nothing is ever unpickled: episodes are mapped from the fields
+``episode.json`` lists, never through TensorDict's own metadata. Bad input raises ``ValueError``
+naming the file: a truncated or corrupt episode, a schema-version mismatch, a tactile layout that
+differs from the model's, NaN in stored taxels/actions/proprio (found by ``verify`` and by the
+statistics pass), a stale split, invalid statistics.
 """
 from __future__ import annotations
 
@@ -15,12 +18,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tensordict import TensorDict
+import torch
+from tensordict import MemoryMappedTensor, TensorDict
 
 from ..layout import TactileLayout
 from . import format as fmt
-from .split import PAPER_TEST_FRACTION, Split, make_split
-from .stats import DatasetStats, compute_stats
+from .split import PAPER_TEST_FRACTION, SPLIT_KEYS, Split, make_split
+from .stats import STATS_FILE_KEYS, DatasetStats, compute_stats, is_older_cache
 
 
 @dataclass(frozen=True)
@@ -74,8 +78,9 @@ class DemoDataset:
         if not self.root.is_dir():
             raise ValueError(f"{self.root}: dataset folder does not exist")
         meta_path = self.root / fmt.META_FILE
-        raw = fmt.read_json(meta_path, "dataset metadata")
-        fmt.check_schema_version(raw, meta_path)
+        raw = fmt.parse_json(meta_path, "dataset metadata")
+        fmt.check_schema_version(raw, meta_path)  # first: another version's keys are not corruption
+        raw = fmt.check_json(raw, meta_path, "dataset metadata", keys=fmt.META_KEYS)
         self.episodes = self._scan_episodes(raw)
         self.meta = DatasetMeta(
             schema_version=raw["schema_version"],
@@ -85,7 +90,7 @@ class DemoDataset:
             fps=float(raw["fps"]),
             views=tuple(raw["views"]),
             image_shape=tuple(raw["image_shape"]),
-            layout=TactileLayout.from_dict(raw["layout"]),
+            layout=_stored_layout(raw, meta_path),
             layout_fingerprint=raw["layout_fingerprint"],
             episode_lengths=tuple(e.length for e in self.episodes),
             episode_tasks=tuple(e.task for e in self.episodes),
@@ -96,6 +101,7 @@ class DemoDataset:
         if max_open_episodes is None:  # every mapped file holds a descriptor
             max_open_episodes = min(512, _fd_limit() // (2 * len(fmt.step_fields(self.meta.views))))
         self._max_open = max(1, int(max_open_episodes))
+        self._checked: set[int] = set()  # episodes whose crc32 this process has checked
         self._split: Split | None = None
         self._stats: DatasetStats | None = None
 
@@ -124,23 +130,34 @@ class DemoDataset:
 
     def arrays(self, index: int) -> dict[str, np.memmap]:
         """Read-only memmaps of episode ``index``: ``tactile`` (T,5,120,3), ``proprio``/``action``
-        (T,18), ``score`` (T,), ``images/<view>`` (T,H,W,3) uint8."""
+        (T,18), ``score`` (T,), ``images/<view>`` (T,H,W,3) uint8. The first call per episode
+        checks every file's crc32."""
         if index in self._open:
             self._open.move_to_end(index)
             return self._open[index]
         ep = self.episodes[index]
-        maps = {
-            name: np.memmap(fmt.field_file(ep.path, name), dtype=f["dtype"], mode="r", shape=tuple(f["shape"]))
-            for name, f in ep.files.items()
-        }
+        maps = _map_episode(ep)
+        if index not in self._checked:
+            _check_crc(ep, maps)
+            self._checked.add(index)
         self._open[index] = maps
         if len(self._open) > self._max_open:
             self._open.popitem(last=False)
         return maps
 
     def episode_td(self, index: int) -> TensorDict:
-        """Episode ``index`` as the memory-mapped TensorDict it was written as."""
-        return TensorDict.load_memmap(self.episodes[index].path)
+        """Episode ``index`` as a memory-mapped TensorDict (``images`` nested), built from the files
+        ``episode.json`` lists: TensorDict's own ``meta.json`` is never read, so nothing unpickles."""
+        self.arrays(index)  # crc32 on first use, like every other reader
+        ep = self.episodes[index]
+        fields, images = {}, {}
+        for name, f in ep.files.items():
+            t = MemoryMappedTensor.from_filename(fmt.field_file(ep.path, name), dtype=getattr(torch, f["dtype"]), shape=torch.Size(f["shape"]))
+            if name.startswith("images/"):
+                images[name.split("/", 1)[1]] = t
+            else:
+                fields[name] = t
+        return TensorDict({**fields, "images": TensorDict(images, batch_size=[ep.length])}, batch_size=[ep.length])
 
     def bytes_on_disk(self) -> int:
         return sum(f.stat().st_size for f in self.root.rglob("*") if f.is_file())
@@ -149,19 +166,18 @@ class DemoDataset:
     def check_layout(self, layout: TactileLayout) -> None:
         if layout.fingerprint() != self.meta.layout_fingerprint:
             raise ValueError(
-                f"{self.root / fmt.META_FILE}: the dataset's tactile layout {self.meta.layout.name!r} "
-                f"(fingerprint {self.meta.layout_fingerprint}) differs from the model's layout "
-                f"{layout.name!r} (fingerprint {layout.fingerprint()})"
+                f"{self.root / fmt.META_FILE}: the dataset's tactile layout differs from the model's: "
+                f"{self.meta.layout.difference(layout)}"
             )
 
     def verify(self) -> None:
-        """Full scan: every file's crc32 and finiteness of taxels, actions and proprio."""
+        """Full scan: no unknown file in any episode folder, every file's crc32, finiteness of taxels,
+        actions and proprio."""
         for ep in self.episodes:
-            maps = self.arrays(ep.index)
-            for name, f in ep.files.items():
-                crc = zlib.crc32(np.ascontiguousarray(maps[name]).data) & 0xFFFFFFFF
-                if crc != f["crc32"]:
-                    raise ValueError(f"{fmt.field_file(ep.path, name)}: corrupt episode data (crc32 {crc:08x}, expected {f['crc32']:08x})")
+            _check_no_unknown_files(ep)
+            maps = _map_episode(ep)  # checked here whether or not an earlier use checked it
+            _check_crc(ep, maps)
+            self._checked.add(ep.index)
             _check_finite(ep, maps)
 
     # ---- split and statistics --------------------------------------------------------------------
@@ -171,7 +187,7 @@ class DemoDataset:
         if self._split is None:
             path = self.root / fmt.SPLIT_FILE
             if path.exists():
-                split = Split.from_dict(fmt.read_json(path, "split"), path)
+                split = Split.from_dict(fmt.read_json(path, "split", keys=SPLIT_KEYS), path)
                 stored = sorted(split.train + split.test)
                 if stored != list(range(len(self))):
                     raise ValueError(
@@ -195,13 +211,10 @@ class DemoDataset:
             path = self.root / fmt.STATS_FILE
             stats = None
             if path.exists():
-                d = fmt.read_json(path, "statistics")
-                if d.get("split_id") == self.split_id:
-                    try:
-                        stats = DatasetStats.from_dict(d)
-                    except KeyError:  # a cache from an older version: recompute it
-                        stats = None
-            if stats is None:
+                d = fmt.read_json(path, "statistics", keys=STATS_FILE_KEYS)
+                if d.get("split_id") == self.split_id and not is_older_cache(d):
+                    stats = DatasetStats.from_dict(d, path)
+            if stats is None:  # none yet, another split's, or an older version's: recompute
                 stats = self.compute_stats()
                 _try_write(path, stats.to_dict())
             self._stats = stats
@@ -228,14 +241,19 @@ def finalize_dataset(root: str | Path, *, test_fraction: float = PAPER_TEST_FRAC
     root = Path(root)
     ds = DemoDataset(root)
     split = make_split(ds.meta.episode_tasks, test_fraction, seed)
-    fmt.write_json_atomic(root / fmt.SPLIT_FILE, split.to_dict())
+    fmt.write_json_atomic(root / fmt.SPLIT_FILE, split.to_dict(), seal=True)
     ds._split, ds._stats = split, None
-    fmt.write_json_atomic(root / fmt.STATS_FILE, ds.compute_stats().to_dict())
+    fmt.write_json_atomic(root / fmt.STATS_FILE, ds.compute_stats().to_dict(), seal=True)
     return DemoDataset(root)
 
 
+def read_episode_json(path: Path) -> dict:
+    """``episode.json`` of the episode folder ``path``, checked against its sha256 and key set."""
+    return fmt.read_json(path / fmt.EPISODE_FILE, "episode metadata (truncated or corrupt episode)", keys=fmt.EPISODE_KEYS)
+
+
 def _read_episode(path: Path, index: int, tasks: list[str], fields: dict) -> EpisodeInfo:
-    info = fmt.read_json(path / fmt.EPISODE_FILE, "episode metadata (truncated or corrupt episode)")
+    info = read_episode_json(path)
     files = info.get("files", {})
     missing = sorted(set(fields) - set(files))
     if missing:
@@ -266,6 +284,45 @@ def _read_episode(path: Path, index: int, tasks: list[str], fields: dict) -> Epi
     )
 
 
+def _stored_layout(raw: dict, meta_path: Path) -> TactileLayout:
+    """The dataset's layout; it must still hash to the fingerprint stored beside it."""
+    try:
+        layout = TactileLayout.from_dict(raw["layout"])
+    except ValueError as e:
+        raise ValueError(f"{meta_path}: {e}") from None
+    if layout.fingerprint() != raw.get("layout_fingerprint"):
+        raise ValueError(f"{meta_path}: corrupt dataset metadata: the stored layout hashes to {layout.fingerprint()}, "
+                         f"its layout_fingerprint says {raw.get('layout_fingerprint')!r}")
+    return layout
+
+
+def _map_episode(ep: EpisodeInfo) -> dict[str, np.memmap]:
+    return {name: np.memmap(fmt.field_file(ep.path, name), dtype=f["dtype"], mode="r", shape=tuple(f["shape"]))
+            for name, f in ep.files.items()}
+
+
+def _check_crc(ep: EpisodeInfo, maps: dict[str, np.ndarray]) -> None:
+    for name, f in ep.files.items():
+        crc = zlib.crc32(np.ascontiguousarray(maps[name]).data) & 0xFFFFFFFF
+        if crc != f["crc32"]:
+            raise ValueError(f"{fmt.field_file(ep.path, name)}: corrupt episode data (crc32 {crc:08x}, expected {f['crc32']:08x})")
+
+
+def _check_no_unknown_files(ep: EpisodeInfo) -> None:
+    """An episode folder holds its field files, ``episode.json`` and TensorDict's metadata, nothing
+    else: an extra file (a planted pickle, a stray copy) is reported, never read."""
+    expected = {fmt.EPISODE_FILE, fmt.TENSORDICT_META}
+    for name in ep.files:
+        expected.add(fmt.field_file(Path(), name).as_posix())
+        if "/" in name:
+            expected.add(f"{name.rsplit('/', 1)[0]}/{fmt.TENSORDICT_META}")
+    folders = {Path(e).parent.as_posix() for e in expected} - {"."}
+    for p in sorted(ep.path.rglob("*")):
+        rel = p.relative_to(ep.path).as_posix()
+        if rel not in (folders if p.is_dir() and not p.is_symlink() else expected):
+            raise ValueError(f"{p}: unknown file in episode folder {ep.path.name} (expected only {sorted(expected)})")
+
+
 def _check_finite(ep: EpisodeInfo, maps: dict[str, np.ndarray]) -> None:
     for name in fmt.FINITE_FIELDS:
         bad = int((~np.isfinite(maps[name])).sum())
@@ -286,6 +343,6 @@ def _try_write(path: Path, data: dict) -> None:
     # Derived files (split, stats) are a cache of pure functions of the data: a read-only
     # dataset still opens, it just recomputes them.
     try:
-        fmt.write_json_atomic(path, data)
+        fmt.write_json_atomic(path, data, seal=True)
     except OSError:
         pass

@@ -81,8 +81,9 @@ class EpisodeWriter:
             raise ValueError(f"image_shape: expected (H, W, 3), got {tuple(image_shape)}")
         meta_path = self.root / fmt.META_FILE
         if meta_path.exists():
-            meta = fmt.read_json(meta_path, "dataset metadata")
+            meta = fmt.parse_json(meta_path, "dataset metadata")
             fmt.check_schema_version(meta, meta_path)
+            meta = fmt.check_json(meta, meta_path, "dataset metadata", keys=fmt.META_KEYS)
             diff = [k for k, v in wanted.items() if meta.get(k) != v]
             if diff:
                 details = "; ".join(f"{k}: stored {meta.get(k)!r}, requested {wanted[k]!r}" for k in diff if k != "layout")
@@ -94,7 +95,7 @@ class EpisodeWriter:
         for task, text in (instructions or {}).items():
             self._set_instruction(task, text)
         if not meta_path.exists():
-            fmt.write_json_atomic(meta_path, self.meta)
+            fmt.write_json_atomic(meta_path, self.meta, seal=True)
         self._clean_tmp()
         self.fields = fmt.step_fields(self.meta["views"], self.meta["image_shape"])
 
@@ -122,7 +123,7 @@ class EpisodeWriter:
         if known is None:
             self.meta["instructions"][task] = str(text)
             if (self.root / fmt.META_FILE).exists():
-                fmt.write_json_atomic(self.root / fmt.META_FILE, self.meta)
+                fmt.write_json_atomic(self.root / fmt.META_FILE, self.meta, seal=True)
 
     # ---- writing ---------------------------------------------------------------------------------
     def _validate(self, steps) -> dict[str, torch.Tensor]:
@@ -210,7 +211,7 @@ class EpisodeWriter:
                 "files": files,
                 "extra": dict(extra or {}),
             }
-            fmt.write_json_atomic(tmp / fmt.EPISODE_FILE, info)
+            fmt.write_json_atomic(tmp / fmt.EPISODE_FILE, info, seal=True)
             _fsync_tree(tmp)
             os.replace(tmp, final)
         except BaseException:

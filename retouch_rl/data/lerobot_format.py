@@ -17,10 +17,20 @@ data file under ``videos/<key>/chunk-XXX/file-YYY.mp4``, episodes back to back, 
 retouch-rl's own metadata (task names, layout, split, per-episode score/success) rides along in
 ``info.json["retouch_rl"]`` and ``retouch_rl/*`` episode columns; a dataset without them (a real
 recording) imports with defaults.
+
+Integrity: an export also writes ``meta/retouch_rl_checksums.json``, the SHA-256 of every other
+file, and import checks them before reading anything else, so a flipped byte is named by file.
+Both directions build their result in a hidden ``.tmp-`` folder beside the target and rename it
+into place at the end: a killed or failed run leaves no target (nothing that opens as a smaller
+dataset), only the hidden folder, which the next run to the same target removes.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import os
+import shutil
+import uuid
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -33,7 +43,7 @@ from ..layout import TactileLayout, builtin_layout
 from ..schema import SCHEMA_VERSION, STATE_DIM, TACTILE_FRAME
 from . import format as fmt
 from .dataset import DemoDataset, finalize_dataset
-from .episode_writer import EpisodeWriter
+from .episode_writer import EpisodeWriter, _fsync_tree
 from .png import decode_png, encode_png
 from .split import Split
 from .video import PIX_FMT, VideoCursor, VideoWriter
@@ -42,6 +52,7 @@ CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+CHECKSUMS = "meta/retouch_rl_checksums.json"
 IMAGE_PREFIX = "observation.images."
 STATE, TACTILE, ACTION, SCORE = "observation.state", "observation.tactile", "action", "score"
 JOINTS = [f"arm_{i}" for i in range(6)] + [f"hand_{i}" for i in range(12)]
@@ -163,8 +174,78 @@ def export_lerobot(
     """
     ds = dataset if isinstance(dataset, DemoDataset) else DemoDataset(dataset)
     out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise ValueError(f"{out}: export target exists and is not empty")
+    _check_target(out, "export")
+    tmp = _staging(out)
+    try:
+        _write_export(ds, tmp, video=video, data_files_size_in_mb=data_files_size_in_mb, chunks_size=chunks_size, robot_type=robot_type)
+        _write_checksums(tmp)
+        _publish(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _check_target(target: Path, what: str) -> None:
+    if target.exists() and (not target.is_dir() or any(target.iterdir())):
+        raise ValueError(f"{target}: {what} target exists and is not an empty folder")
+
+
+def _staging(target: Path) -> Path:
+    """A fresh hidden folder beside ``target``; leftovers of killed runs to the same target go."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    for old in target.parent.glob(f"{fmt.TMP_PREFIX}{target.name}-*"):
+        shutil.rmtree(old, ignore_errors=True)
+    tmp = target.parent / f"{fmt.TMP_PREFIX}{target.name}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    return tmp
+
+
+def _publish(tmp: Path, target: Path) -> None:
+    """Flush ``tmp`` and rename it to ``target`` (absent or an empty folder) in one step."""
+    _fsync_tree(tmp)
+    os.replace(tmp, target)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _write_checksums(root: Path) -> None:
+    files = {p.relative_to(root).as_posix(): _sha256(p) for p in sorted(root.rglob("*")) if p.is_file()}
+    fmt.write_json_atomic(root / CHECKSUMS, {"algorithm": "sha256", "files": files}, seal=True)
+
+
+def verify_checksums(root: str | Path) -> bool:
+    """Check every file of the LeRobot folder ``root`` against ``meta/retouch_rl_checksums.json``;
+    False when there is none (a recording from elsewhere). A changed, missing or unlisted file is a
+    ``ValueError`` naming it."""
+    root = Path(root)
+    path = root / CHECKSUMS
+    if not path.exists():
+        return False
+    manifest = fmt.read_json(path, "LeRobot export checksums", keys=("algorithm", "files"))
+    files = manifest.get("files")
+    if manifest.get("algorithm") != "sha256" or not isinstance(files, dict):
+        raise ValueError(f"{path}: corrupt LeRobot export checksums (expected algorithm sha256 and a files mapping)")
+    for rel, want in sorted(files.items()):
+        f = root / rel
+        if not f.is_file():
+            raise ValueError(f"{f}: listed in {path} but missing")
+        if _sha256(f) != want:
+            raise ValueError(f"{f}: sha256 does not match the one in {path} (corrupted or replaced)")
+    listed = set(files) | {CHECKSUMS}
+    unlisted = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file() and p.relative_to(root).as_posix() not in listed)
+    if unlisted:
+        raise ValueError(f"{root / unlisted[0]}: not listed in {path}; an export holds only the files it lists")
+    return True
+
+
+def _write_export(ds: DemoDataset, out: Path, *, video: bool, data_files_size_in_mb: float, chunks_size: int, robot_type: str) -> None:
     (out / "meta").mkdir(parents=True, exist_ok=True)
     moments = {k: _Moments() for k in (STATE, TACTILE, ACTION)}
     episodes, writer, chunk, file, written, index = [], None, 0, 0, 0, 0
@@ -252,28 +333,44 @@ def export_lerobot(
             "layout": ds.meta.layout.to_dict(),
             "layout_fingerprint": ds.meta.layout_fingerprint,
             "split": ds.split.to_dict(),
+            "checksums": CHECKSUMS,
         },
     }
     fmt.write_json_atomic(out / "meta" / "info.json", info)
     stats = {k: m.to_dict() for k, m in moments.items() if m.n}
     stats = {k: {s: (np.asarray(v).reshape(TACTILE_FRAME).tolist() if k == TACTILE and s != "count" else v) for s, v in d.items()} for k, d in stats.items()}
     fmt.write_json_atomic(out / "meta" / "stats.json", stats)
-    return out
 
 
 def read_lerobot_tasks(root: Path) -> dict[int, str]:
     """``meta/tasks.parquet`` -> {task_index: task text}, as TorchRL's LeRobot reader parses it."""
     out = {}
-    for row in pq.read_table(root / "meta" / "tasks.parquet").to_pylist():
+    path = root / "meta" / "tasks.parquet"
+    for row in _read_parquet(path).to_pylist():
         text = row.get("task", row.get("__index_level_0__"))
+        if "task_index" not in row or text is None:
+            raise ValueError(f"{path}: expected columns task_index and task (or the pandas index), got {sorted(row)}")
         out[int(row["task_index"])] = str(text)
     return out
+
+
+def _read_parquet(path: Path) -> pa.Table:
+    """``pq.read_table`` with a missing or undecodable file as a ValueError naming it."""
+    if not path.is_file():
+        raise ValueError(f"{path}: missing LeRobot file")
+    try:
+        return pq.read_table(path)
+    except (pa.ArrowException, OSError) as e:
+        raise ValueError(f"{path}: corrupt parquet file ({' '.join(str(e).split())[:200]})") from None
 
 
 def read_lerobot_episodes(root: Path) -> list[dict]:
     rows = []
     for f in sorted((root / "meta" / "episodes").rglob("*.parquet")):
-        rows.extend(pq.read_table(f).to_pylist())
+        file_rows = _read_parquet(f).to_pylist()
+        if any(not isinstance(r.get("episode_index"), int) for r in file_rows):
+            raise ValueError(f"{f}: every episode row needs an integer episode_index")
+        rows.extend(file_rows)
     return sorted(rows, key=lambda r: int(r["episode_index"]))
 
 
@@ -285,14 +382,31 @@ def import_lerobot(
     views: Sequence[str] | None = None,
     task_names: Mapping[str, str] | None = None,
 ) -> DemoDataset:
-    """Read a LeRobot v3 folder ``src`` into a new retouch-rl dataset at ``dst``.
+    """Read a LeRobot v3 folder ``src`` into a new retouch-rl dataset at ``dst`` (absent or empty).
 
     ``views``: which ``observation.images.<view>`` features to keep (default: all). ``task_names``:
     task text -> short task name (default: the names stored by ``export_lerobot``, else the text).
+    The checksums of an ``export_lerobot`` folder are verified first.
     """
     src, dst = Path(src), Path(dst)
     info_path = src / "meta" / "info.json"
     info = fmt.read_json(info_path, "LeRobot info")
+    extra = info.get("retouch_rl", {})
+    if not verify_checksums(src) and isinstance(extra, dict) and "checksums" in extra:
+        raise ValueError(f"{src / CHECKSUMS}: missing; {info_path} says the export carries it")
+    _check_target(dst, "import")
+    tmp = _staging(dst)
+    try:
+        _import_into(src, tmp, info, layout=layout, views=views, task_names=task_names)
+        _publish(tmp, dst)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return DemoDataset(dst)
+
+
+def _import_into(src: Path, dst: Path, info: dict, *, layout, views, task_names) -> None:
+    info_path = src / "meta" / "info.json"
     version = str(info.get("codebase_version", ""))
     if not version.startswith("v3"):
         raise ValueError(f"{info_path}: codebase_version {version!r}; this reader expects the v3 layout")
@@ -322,17 +436,38 @@ def import_lerobot(
         layout=layout or (TactileLayout.from_dict(extra["layout"]) if "layout" in extra else builtin_layout()),
         instructions={name_of.get(t, t): t for t in texts.values()},
     )
-    if writer.num_episodes():
-        raise ValueError(f"{dst}: import target already holds {writer.num_episodes()} episodes")
     tables: dict[Path, pa.Table] = {}
     cursors: dict[str, VideoCursor] = {}
     for row in read_lerobot_episodes(src):
-        path = src / info.get("data_path", DATA_PATH).format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+        try:
+            path = src / info.get("data_path", DATA_PATH).format(chunk_index=int(row["data/chunk_index"]), file_index=int(row["data/file_index"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{src / 'meta' / 'episodes'}: episode {row['episode_index']}: bad or missing data file columns ({e!r})") from None
         if path not in tables:
             tables.clear()  # one data file in memory at a time
-            tables[path] = pq.read_table(path)
-        table = tables[path]
-        e = int(row["episode_index"])
+            tables[path] = _read_parquet(path)
+        steps, task = _episode_steps(src, info, row, tables[path], path, views, feats, shape, cursors, texts, name_of)
+        seed = row.get("retouch_rl/seed", -1)
+        writer.write(
+            {k: np.asarray(x) for k, x in steps.items()},
+            task=task,
+            success=bool(row.get("retouch_rl/success", True)),
+            score=row.get("retouch_rl/score"),
+            setting=row.get("retouch_rl/setting") or "standard",
+            seed=None if seed is None or seed < 0 else int(seed),
+        )
+    if "split" in extra:
+        split = Split.from_dict(extra["split"], info_path)
+        fmt.write_json_atomic(dst / fmt.SPLIT_FILE, split.to_dict(), seal=True)
+        DemoDataset(dst).stats  # computed on the imported train split and cached
+    else:
+        finalize_dataset(dst)
+
+
+def _episode_steps(src, info, row, table, path, views, feats, shape, cursors, texts, name_of) -> tuple[dict, str]:
+    """The stored arrays and task name of one episode row; a missing column names ``path``."""
+    e = int(row["episode_index"])
+    try:
         frames = table.filter(pc.equal(table["episode_index"], e))
         if frames.num_rows != int(row["length"]):
             raise ValueError(f"{path}: episode {e} has {frames.num_rows} frames, meta/episodes says {row['length']}")
@@ -349,24 +484,20 @@ def import_lerobot(
             if feats[key]["dtype"] == "video":
                 steps[f"images/{v}"] = _video_frames(src, info, row, key, cursors)
             else:
-                steps[f"images/{v}"] = np.stack([decode_png(im["bytes"], f"{path}:{key}") for im in frames[key].to_pylist()])
-        task = row.get("retouch_rl/task") or name_of.get(texts[int(frames["task_index"][0].as_py())], texts[int(frames["task_index"][0].as_py())])
-        seed = row.get("retouch_rl/seed", -1)
-        writer.write(
-            {k: np.asarray(x) for k, x in steps.items()},
-            task=task,
-            success=bool(row.get("retouch_rl/success", True)),
-            score=row.get("retouch_rl/score"),
-            setting=row.get("retouch_rl/setting") or "standard",
-            seed=None if seed is None or seed < 0 else int(seed),
-        )
-    if "split" in extra:
-        split = Split.from_dict(extra["split"], info_path)
-        fmt.write_json_atomic(dst / fmt.SPLIT_FILE, split.to_dict())
-        ds = DemoDataset(dst)
-        ds.stats  # computed on the imported train split and cached
-        return DemoDataset(dst)
-    return finalize_dataset(dst)
+                steps[f"images/{v}"] = np.stack([_image(im, f"{path}:{key}", shape) for im in frames[key].to_pylist()])
+        text = texts[int(frames["task_index"][0].as_py())]
+    except (KeyError, TypeError, IndexError, pa.ArrowException) as err:
+        raise ValueError(f"{path}: episode {e}: missing or malformed column ({type(err).__name__}: {' '.join(str(err).split())[:200]})") from None
+    return steps, row.get("retouch_rl/task") or name_of.get(text, text)
+
+
+def _image(cell, name: str, shape) -> np.ndarray:
+    if not isinstance(cell, dict) or not isinstance(cell.get("bytes"), bytes):
+        raise ValueError(f"{name}: expected an image struct with PNG bytes, got {type(cell).__name__}")
+    img = decode_png(cell["bytes"], name)
+    if list(img.shape) != list(shape):
+        raise ValueError(f"{name}: image of shape {list(img.shape)}, the feature says {list(shape)}")
+    return img
 
 
 def _height_width(feature: dict) -> tuple[int, int]:

@@ -2,7 +2,9 @@
 
 LeRobot's ``image`` features are PNG bytes inside the parquet files; Pillow is not a dependency
 here, so this small codec writes and reads them. Encoding uses filter type 0 on every row, which
-every PNG reader accepts; decoding handles all five row filters.
+every PNG reader accepts; decoding handles all five row filters. Decoding checks every chunk's
+crc32 and turns any malformed input (a bad zlib stream, a short chunk, a wrong size) into a
+``ValueError`` naming the image, so a corrupt file never surfaces as ``zlib.error``.
 """
 from __future__ import annotations
 
@@ -31,12 +33,25 @@ def encode_png(img: np.ndarray, level: int = 1) -> bytes:
 
 def decode_png(data: bytes, name: str = "image") -> np.ndarray:
     """PNG bytes -> ``(H, W, 3)`` uint8 (gray is replicated, alpha dropped)."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ValueError(f"{name}: expected PNG bytes, got {type(data).__name__}")
+    data = bytes(data)
+    try:
+        return _decode(data, name)
+    except (zlib.error, struct.error) as e:  # the codec's own errors say nothing of which image
+        raise ValueError(f"{name}: corrupt PNG ({type(e).__name__}: {e})") from None
+
+
+def _decode(data: bytes, name: str) -> np.ndarray:
     if data[:8] != _SIGNATURE:
         raise ValueError(f"{name}: not a PNG image")
     pos, idat, header = 8, [], None
     while pos < len(data):
         (length,) = struct.unpack(">I", data[pos : pos + 4])
         kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + length]
+        (crc,) = struct.unpack(">I", data[pos + 8 + length : pos + 12 + length])
+        if zlib.crc32(kind + body) & 0xFFFFFFFF != crc:
+            raise ValueError(f"{name}: corrupt PNG (crc32 of chunk {kind!r} at byte {pos} does not match)")
         pos += 12 + length
         if kind == b"IHDR":
             header = struct.unpack(">IIBBBBB", body)
@@ -50,7 +65,10 @@ def decode_png(data: bytes, name: str = "image") -> np.ndarray:
     if depth != 8 or ctype not in _CHANNELS or interlace:
         raise ValueError(f"{name}: unsupported PNG (bit depth {depth}, colour type {ctype}, interlace {interlace}); expected 8-bit gray/RGB/RGBA")
     c = _CHANNELS[ctype]
-    rows = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8).reshape(h, 1 + w * c)
+    raw = zlib.decompress(b"".join(idat))
+    if len(raw) != h * (1 + w * c):
+        raise ValueError(f"{name}: corrupt PNG ({len(raw)} bytes of pixel rows, expected {h * (1 + w * c)} for {w}x{h})")
+    rows = np.frombuffer(raw, np.uint8).reshape(h, 1 + w * c)
     out = _unfilter(rows[:, 0], rows[:, 1:].astype(np.int32), c, name).reshape(h, w, c)
     if c == 1:
         out = np.repeat(out, 3, axis=2)

@@ -18,6 +18,7 @@ import numpy as np
 from . import format as fmt
 
 PAPER_TEST_FRACTION = 100 / 900
+SPLIT_KEYS = ("train", "test", "seed", "test_fraction", "split_id")
 
 
 @dataclass(frozen=True)
@@ -54,8 +55,8 @@ class Split:
             split = cls(tuple(int(i) for i in d["train"]), tuple(int(i) for i in d["test"]), int(d["seed"]), float(d["test_fraction"]))
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{path}: corrupt split ({e!r})") from None
-        if "split_id" in d and d["split_id"] != split.split_id:
-            raise ValueError(f"{path}: split_id {d['split_id']!r} does not match its lists ({split.split_id!r})")
+        if d.get("split_id") != split.split_id:  # every writer stores it: a missing one is corruption
+            raise ValueError(f"{path}: split_id {d.get('split_id')!r} does not match its lists ({split.split_id!r})")
         return split
 
 

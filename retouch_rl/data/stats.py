@@ -7,12 +7,15 @@
 
 Computed once by streaming the memory-mapped episodes in float64 (the dataset is never loaded
 whole) and cached in ``stats.json`` together with the ``split_id`` they belong to. Test-split
-episodes never contribute.
+episodes never contribute. A std is floored at ``STD_FLOOR`` when computed, so a stored std that
+is zero, negative or not finite did not come from ``compute_stats``: reading it is an error, since
+normalizing by it would blow the losses up silently.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable
+from pathlib import Path
+from typing import Iterable, Mapping
 
 import numpy as np
 import torch
@@ -23,6 +26,10 @@ STD_FLOOR = 1e-6  # a constant dimension (e.g. a joint the expert never moves) m
 CHUNK_STEPS = 256  # frames read at a time while streaming
 NAMES = ("taxel", "action", "proprio", "action_delta")
 STAT_KEYS = tuple(f"{n}_{s}" for n in NAMES for s in ("mean", "std"))
+STATS_FILE_KEYS = (*STAT_KEYS, "num_frames", "split_id")
+STAT_DIMS = {"taxel": 3, "action": 18, "proprio": 18, "action_delta": 18}
+# Entries added after the first version of stats.json: a cache without them is recomputed.
+LATER_KEYS = ("action_delta_mean", "action_delta_std")
 
 
 @dataclass(frozen=True)
@@ -53,12 +60,38 @@ class DatasetStats:
         return {**d, "num_frames": self.num_frames, "split_id": self.split_id}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "DatasetStats":
-        missing = [k for k in (*STAT_KEYS, "num_frames", "split_id") if k not in d]
+    def from_dict(cls, d: Mapping, path: str | Path = "stats.json") -> "DatasetStats":
+        """Statistics from their ``to_dict`` form; a missing entry, a wrong length, a non-finite
+        mean or a std that is not > 0 is a ``ValueError`` naming ``path`` and the entry."""
+        missing = [k for k in STATS_FILE_KEYS if k not in d]
         if missing:
-            raise KeyError(f"statistics: missing entries {missing}")
-        tensors = {k: torch.tensor(d[k], dtype=torch.float32) for k in STAT_KEYS}
-        return cls(**tensors, num_frames=int(d["num_frames"]), split_id=str(d["split_id"]))
+            raise ValueError(f"{path}: statistics miss the entries {missing}; delete the file to have it recomputed")
+        tensors = {k: _stat_vector(d[k], k, path) for k in STAT_KEYS}
+        frames = d["num_frames"]
+        if isinstance(frames, bool) or not isinstance(frames, int) or frames < 1:
+            raise ValueError(f"{path}: num_frames: expected an integer >= 1, got {frames!r}")
+        return cls(**tensors, num_frames=frames, split_id=str(d["split_id"]))
+
+
+def is_older_cache(d: Mapping) -> bool:
+    """A ``stats.json`` of the first version: all but the later entries, which it lacks."""
+    return all(k not in d for k in LATER_KEYS) and all(k in d for k in STATS_FILE_KEYS if k not in LATER_KEYS)
+
+
+def _stat_vector(value, key: str, path) -> torch.Tensor:
+    dim = STAT_DIMS[key.rsplit("_", 1)[0]]
+    try:
+        x = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        x = None
+    if x is None or x.shape != (dim,):
+        raise ValueError(f"{path}: {key}: expected a list of {dim} numbers, got {value!r}"[:300])
+    if not np.isfinite(x).all():
+        raise ValueError(f"{path}: {key}: expected finite values, got {x.tolist()}")
+    if key.endswith("_std") and (x <= 0).any():
+        raise ValueError(f"{path}: {key}: expected every std > 0 (computed ones are floored at {STD_FLOOR}), "
+                         f"got {x.tolist()}; a zero std would divide the normalized data by zero")
+    return torch.tensor(x, dtype=torch.float32)
 
 
 class _Moments:

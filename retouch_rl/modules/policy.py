@@ -16,16 +16,18 @@ its measured angle, so both are resolved finely. The training losses live in ``o
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from retouch_rl.atomic import atomic_path
+from retouch_rl.atomic import atomic_path, remove_stale_temps
+from retouch_rl.integrity import IntegrityError, load_state_checked, read_safetensors, seal_json, verify_json
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.action_expert import ActionExpert
 from retouch_rl.modules.configuration import PolicyConfig
@@ -41,7 +43,8 @@ def _mean_std(stats: Any, name: str) -> tuple[torch.Tensor, torch.Tensor]:
     """``(name_mean, name_std)``, both ``(18,)``, checked."""
     mean, std = _stat(stats, name, "mean"), _stat(stats, name, "std")
     if mean is None or std is None:
-        raise ValueError(f"stats: missing {name}_mean/{name}_std, expected shape ({STATE_DIM},)")
+        raise ValueError(f"stats: missing {name}_mean/{name}_std (entries of the dataset's stats.json), "
+                         f"expected shape ({STATE_DIM},)")
     check_tensor(f"{name}_mean", mean, (STATE_DIM,), batch_dims=0)
     check_tensor(f"{name}_std", std, (STATE_DIM,), batch_dims=0)
     if (std < 0).any():
@@ -50,15 +53,12 @@ def _mean_std(stats: Any, name: str) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _stat(stats: Any, name: str, part: str) -> torch.Tensor | None:
-    """``stats.name_part``, ``stats["name_part"]`` or ``stats[name][part]``; None when absent."""
-    flat = f"{name}_{part}"
-    for get in (lambda: stats[flat], lambda: getattr(stats, flat), lambda: stats[name][part], lambda: getattr(stats, name)[part]):
-        try:
-            value = get()
-        except (KeyError, AttributeError, TypeError, IndexError):
-            continue
-        return torch.as_tensor(value, dtype=torch.float32)
-    return None
+    """``stats["<name>_<part>"]`` (a ``DatasetStats`` or a flat mapping); None when absent."""
+    try:
+        value = stats[f"{name}_{part}"]
+    except KeyError:
+        return None
+    return torch.as_tensor(value, dtype=torch.float32)
 
 
 class ReTouchPolicy(TensorDictModuleBase):
@@ -117,7 +117,7 @@ class ReTouchPolicy(TensorDictModuleBase):
         With ``actions="delta"`` a joint is modelled as a delta where its delta spread is narrower
         than its absolute one (the arm, a pressing finger); a joint the demos hold at one target (a
         curled finger) stays absolute, since its delta would carry the state's whole spread.
-        Accepts a mapping or object with ``action_mean`` ... fields, or nested ``{"action": {"mean": ..}}``.
+        ``stats`` is a ``DatasetStats`` or a flat mapping with the same entries (``stats["action_mean"]``).
         """
         (action_mean, action_std), (proprio_mean, proprio_std) = _mean_std(stats, "action"), _mean_std(stats, "proprio")
         if self.cfg.actions == "delta":
@@ -138,10 +138,13 @@ class ReTouchPolicy(TensorDictModuleBase):
         return [e.tactile for e in (self.fae, self.hae) if e is not None and e.tactile is not None]
 
     def load_pretrained_tpe(self, path: str | Path) -> None:
-        """Initialize both experts' TPE copies from stage-1 weights (``TactilePatchEncoder.save``)."""
+        """Initialize both experts' TPE copies from stage-1 weights (``TPEPretrainLoss.export_encoder``),
+        after checking the sha256 in its header (a file without one, e.g. from
+        ``TactilePatchEncoder.save``, loads with a warning)."""
         for enc in self.tactile_encoders():
             if not hasattr(enc, "load_pretrained") or self.cfg.switches.tactile != "tpe":
                 raise ValueError(f"variant {self.cfg.variant!r}: has no Tactile-Patch Encoder to load")
+        for enc in self.tactile_encoders():
             enc.load_pretrained(path)
 
     def normalize_state(self, proprio: torch.Tensor) -> torch.Tensor:
@@ -276,7 +279,9 @@ class ReTouchPolicy(TensorDictModuleBase):
     # --- deployable export -------------------------------------------------------------------------
     def export_deployable(self, path: str | Path) -> Path:
         """Write backbone + FAE + statistics (no HAE, no projector) to ``path/`` as
-        ``model.safetensors`` + ``config.json``, atomically. Load with ``ReTouchPolicy.load_deployable``."""
+        ``model.safetensors`` + ``config.json``, each atomically; ``config.json`` is written last and
+        carries the weights file's sha256 and its own (``integrity.seal_json``), so a kill between the
+        two, or any later change, is refused by ``load_deployable``."""
         if not isinstance(self.backbone, ScratchContextBackbone):
             raise ValueError("export_deployable: only the built-in backbone is exported; save an adapter's weights itself")
         path = Path(path)
@@ -289,7 +294,10 @@ class ReTouchPolicy(TensorDictModuleBase):
             "layout_fingerprint": self.layout.fingerprint(),
             "layout_spec": self.layout.to_dict(),  # the hand travels with the weights
         }
+        for name in ("model.safetensors", "config.json"):
+            remove_stale_temps(path / name)  # left by a killed export
         _atomic(path / "model.safetensors", lambda tmp: save_file(tensors, tmp))
+        meta = seal_json(meta, {"model.safetensors": path / "model.safetensors"})
         _atomic(path / "config.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2, sort_keys=True)))
         return path
 
@@ -297,16 +305,29 @@ class ReTouchPolicy(TensorDictModuleBase):
     def load_deployable(cls, path: str | Path, layout: TactileLayout | None = None) -> "ReTouchPolicy":
         """Rebuild the deploy-only policy written by ``export_deployable`` (no pickle is loaded).
 
-        The tactile layout is the one stored in the export unless ``layout`` is given (it must match).
+        Both files are checked against the sha256 ``config.json`` carries (an export written before
+        checksums loads with a warning); every failure is one ``ValueError`` naming the file. The
+        tactile layout is the one stored in the export unless ``layout`` is given (it must match).
         """
         path = Path(path)
-        meta = json.loads((path / "config.json").read_text())
-        if layout is None:
-            layout = TactileLayout.from_dict(meta["layout_spec"]) if "layout_spec" in meta else builtin_layout()
-        if meta["layout_fingerprint"] != layout.fingerprint():
-            raise ValueError(f"{path}: layout {meta['layout']!r} does not match the given layout {layout.name!r}")
-        policy = cls(PolicyConfig.from_stored(meta["config"]), layout, deploy=True)
-        policy.load_state_dict(load_file(str(path / "model.safetensors")), strict=True)
+        meta_path, weights_path = path / "config.json", path / "model.safetensors"
+        meta = _read_export_meta(meta_path)
+        if not verify_json(meta, meta_path, path):
+            warnings.warn(f"{meta_path}: no sha256 (an export written before checksums); loaded unverified",
+                          stacklevel=2)
+        try:
+            stored_layout = TactileLayout.from_dict(meta["layout_spec"]) if "layout_spec" in meta else builtin_layout()
+            cfg = PolicyConfig.from_stored(meta["config"])
+            fingerprint = meta["layout_fingerprint"]
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{meta_path}: not a policy export's config ({type(e).__name__}: {e})") from e
+        layout = layout if layout is not None else stored_layout
+        if fingerprint != layout.fingerprint():
+            raise ValueError(f"{meta_path}: the export's tactile layout differs from the given one "
+                             f"({stored_layout.difference(layout)})")
+        tensors, _ = read_safetensors(weights_path)
+        policy = cls(cfg, layout, deploy=True)
+        load_state_checked(policy, tensors, weights_path)
         return policy.eval()
 
 
@@ -338,6 +359,19 @@ def _batched(td: TensorDict, fn) -> TensorDict:
         out = fn(td.unsqueeze(0))
         return td.update(out.squeeze(0))
     raise ValueError(f"td: expected batch_size () or (B,), got {tuple(td.batch_size)}")
+
+
+def _read_export_meta(path: Path) -> dict:
+    """An export's ``config.json`` as a dict; a missing or malformed file is named."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file; expected a policy export folder (config.json + model.safetensors)")
+    try:
+        meta = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise IntegrityError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(meta, dict):
+        raise IntegrityError(f"{path}: expected a JSON object, got {type(meta).__name__}")
+    return meta
 
 
 def _atomic(path: Path, write) -> None:

@@ -19,15 +19,17 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from retouch_rl.atomic import atomic_path
+from retouch_rl.atomic import atomic_path, remove_stale_temps
+from retouch_rl.integrity import DIGEST_KEY, load_state_checked, read_verified_safetensors, safetensors_digest
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.tactile_descriptors import DESCRIPTOR_DIM, PatchStatistics, patch_statistics
 from retouch_rl.schema import FORCE_AXES, HISTORY, HORIZON, SEGMENT, Keys, check_tensor
@@ -206,39 +208,34 @@ class TactilePatchEncoder(nn.Module):
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write the encoder's weights and normalization (no heads) as safetensors, atomically."""
+        """Write the encoder's weights and normalization (no heads) as safetensors, atomically, with
+        the ``sha256`` of tensors and metadata in the header (``integrity.safetensors_digest``)."""
         path = Path(path)
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+        metadata = self.metadata()
+        metadata[DIGEST_KEY] = safetensors_digest(tensors, metadata)
+        remove_stale_temps(path)  # left by a killed save
         with atomic_path(path) as tmp:
-            save_file(tensors, tmp, metadata=self.metadata())
+            save_file(tensors, tmp, metadata=metadata)
         return path
 
     def load_pretrained(self, path: str | Path) -> "TactilePatchEncoder":
         """Load weights written by ``save`` (or by ``TPEPretrainLoss.export_encoder``).
 
-        The layout must match; the gating constants stay this encoder's own (``theta_c`` differs
-        between pretraining and policy training). Raises ``ValueError`` on a mismatch.
+        The sha256 in the header is checked (a file without one loads with a warning); the layout
+        must match; the gating constants stay this encoder's own (``theta_c`` differs between
+        pretraining and policy training). Raises ``ValueError`` naming the file on any mismatch.
         """
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="pt") as fh:
-            meta = fh.metadata() or {}
+        state, meta, verified = read_verified_safetensors(path)
+        if not verified:
+            warnings.warn(f"{path}: no sha256 in its header (written before checksums); loaded unverified", stacklevel=2)
         want = self.layout.fingerprint()
         if meta.get("layout_fingerprint") != want:
             raise ValueError(
                 f"{path}: tactile layout fingerprint {meta.get('layout_fingerprint')!r} "
                 f"({meta.get('layout')!r}) does not match this encoder's {want!r} ({self.layout.name!r})"
             )
-        state = load_file(str(path))
-        own = self.state_dict()
-        bad = {k: (tuple(v.shape), tuple(own[k].shape)) for k, v in state.items() if k in own and v.shape != own[k].shape}
-        missing, extra = sorted(set(own) - set(state)), sorted(set(state) - set(own))
-        if bad or missing or extra:
-            raise ValueError(
-                f"{path}: encoder weights do not fit (shape got/expected {bad}, missing {missing}, "
-                f"unexpected {extra}); build the encoder with the same TPEConfig widths"
-            )
-        self.load_state_dict(state)
+        load_state_checked(self, state, path)
         return self
 
 

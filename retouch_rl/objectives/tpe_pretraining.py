@@ -214,7 +214,8 @@ class TPEPretrainLoss(LossModule):
         return tactile_diagnostics(pred_active, pred_distribution, pred.force, t.active, t.distribution, t.force)
 
     def export_encoder(self, path: str | Path) -> Path:
-        """Drop the heads: write the encoder's weights alone, to initialise both experts' TPEs."""
+        """Drop the heads: write the encoder's weights alone (``TactilePatchEncoder.save``, with its
+        sha256), to initialise both experts' TPEs."""
         return self.encoder.save(path)
 
 

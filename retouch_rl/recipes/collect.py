@@ -7,8 +7,12 @@ real MuJoCo envs through a TorchRL collector (``Collector``, or ``MultiSyncColle
 process per worker); finished trajectories are cut out of the collector's batches by their
 ``("collector", "traj_ids")``, failed ones are counted and dropped, successful ones are written
 atomically by ``EpisodeWriter``. Rerunning the same command resumes: the episodes already stored
-count, and each run of a task draws fresh env seeds (``collect_state.json``), so nothing is
-duplicated or lost. The split and the train-split statistics are (re)written at the end.
+count, and each run of a task draws fresh env seeds, so nothing is duplicated or lost. A run's
+seed round is past the one ``collect_state.json`` counts and past every round whose seeds a stored
+episode records, so a lost state file (or a dataset from ``import_lerobot``) cannot replay earlier
+episodes. The whole config is checked before anything is written: a bad value leaves no folder
+behind to block the corrected rerun. The split and the train-split statistics are (re)written at
+the end.
 """
 from __future__ import annotations
 
@@ -26,10 +30,12 @@ from tqdm import tqdm
 from retouch_rl.collectors.builders import shutdown_collector
 from retouch_rl.data import EpisodeWriter, finalize_dataset
 from retouch_rl.data import format as fmt
+from retouch_rl.data.dataset import read_episode_json
 from retouch_rl.envs.sensor import SensorConfig
+from retouch_rl.envs.config import SimConfig
 from retouch_rl.layout import builtin_layout
 from retouch_rl.schema import VIEWS, Keys
-from retouch_rl.training.runtime import setting_params
+from retouch_rl.training.runtime import check_float, check_int, setting_params
 
 STATE_FILE = "collect_state.json"
 STEP_KEYS = (Keys.TACTILE, Keys.PROPRIO, Keys.ACTION)
@@ -56,10 +62,55 @@ def resolve_tasks(task: str, setting: str) -> list[str]:
 def resolve_workers(num_workers) -> int:
     if num_workers in (None, "auto"):
         return max(1, min(2, (os.cpu_count() or 1)))
-    n = int(num_workers)
-    if n < 1:
-        raise ValueError(f"num_workers: expected >= 1 or 'auto', got {num_workers}")
-    return n
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+        raise ValueError(f"num_workers: expected an integer >= 1 or 'auto', got {num_workers!r}")
+    return num_workers
+
+
+def check_config(cfg: DictConfig) -> list[str]:
+    """Check every field before anything is written; return the tasks to collect."""
+    from retouch_rl.envs.params import resolve
+    from retouch_rl.envs.task import task_class, task_setting_params
+
+    if not cfg.get("out"):
+        raise ValueError("out: expected the dataset folder to write, e.g. out=data/xht_sim")
+    out = Path(str(cfg.out))
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} is a file; expected a dataset folder (a new one, or one to resume)")
+    if out.is_dir() and not (out / fmt.META_FILE).exists() and any(p.name != fmt.EPISODES_DIR for p in out.iterdir()):
+        raise ValueError(f"out: {out} is a non-empty folder without {fmt.META_FILE}, not a dataset; choose a new folder or a dataset to resume")
+    check_int(cfg, "episodes", 1)
+    check_int(cfg, "image_size", 16)  # the renderer's minimum (SimConfig)
+    check_int(cfg, "frames_per_batch", 1)
+    check_int(cfg, "max_attempts_factor", 1)
+    check_int(cfg, "seed", 0)  # SeedSequence entropy is non-negative
+    resolve_workers(cfg.get("num_workers"))
+    check_float(cfg, "test_fraction", 0.0, 1.0, high_open=True)
+    if not isinstance(cfg.get("progress"), bool):
+        raise ValueError(f"progress: expected true or false, got {cfg.get('progress')!r}")
+    SimConfig().with_(image_size=int(cfg.image_size), sensor=SensorConfig.from_dict(cfg.sensor))
+    tasks = resolve_tasks(str(cfg.task), str(cfg.setting))
+    for t in tasks:  # an unknown or out-of-range setting parameter fails here, not in a worker
+        resolve(task_class(t).param_spec(cfg.setting), task_setting_params(setting_params(cfg), t), f"setting_params of {t} ({cfg.setting})")
+    return tasks
+
+
+def next_round(cfg: DictConfig, task: str, stored: list[dict], state: dict | None, workers: int) -> int:
+    """The seed round of this run: past the runs ``collect_state.json`` counts, past the newest run a
+    stored episode records, and such that no env seed of the round is one a stored episode of
+    ``task``/``setting`` already carries (an imported dataset records seeds but no runs)."""
+    from retouch_rl.envs.task import task_id as task_index
+
+    seedless = sum(1 for e in stored if e.get("seed") is None)
+    if state is None and seedless:
+        raise ValueError(f"{STATE_FILE}: no record of the {task}/{cfg.setting} runs, and {seedless} stored episodes of it "
+                         "record no env seed, so the seeds already used cannot be told; collect into another out")
+    used = {e["seed"] for e in stored if e.get("seed") is not None}
+    runs = [e["extra"]["run"] for e in stored if isinstance(e.get("extra"), dict) and isinstance(e["extra"].get("run"), int)]
+    rnd = max((state or {}).get("runs", 0), 1 + max(runs, default=-1))
+    while any(round_seed(int(cfg.seed), task_index(task), cfg.setting, rnd, w) in used for w in range(workers)):
+        rnd += 1
+    return rnd
 
 
 def round_seed(seed: int, task_id: int, setting: str, rnd: int, worker: int) -> int:
@@ -127,13 +178,14 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                          f"{mixed[0]['extra']['setting_params']}, this run asks for {params}; use another out")
     have = len(stored)
     need = int(cfg.episodes) - have
+    known = state.get(key)
     st = state.setdefault(key, {"runs": 0, "attempts": 0, "rejected": 0})
     if need <= 0:
         return st
-    rnd = st["runs"]
-    st["runs"] += 1
-    fmt.write_json_atomic(writer.root / STATE_FILE, state)  # before any episode: a resumed run never reuses seeds
     workers = resolve_workers(cfg.num_workers)
+    rnd = next_round(cfg, task, stored, known, workers)
+    st["runs"] = rnd + 1
+    fmt.write_json_atomic(writer.root / STATE_FILE, state, seal=True)  # before any episode: a resumed run never reuses seeds
     seeds = [round_seed(int(cfg.seed), task_index(task), cfg.setting, rnd, w) for w in range(workers)]
     sensor = SensorConfig.from_dict(cfg.sensor)
     env_fns = [
@@ -160,7 +212,7 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                     bar.update(1)
                 elif not success:
                     st["rejected"] += 1
-                fmt.write_json_atomic(writer.root / STATE_FILE, state)
+                fmt.write_json_atomic(writer.root / STATE_FILE, state, seal=True)
             bar.set_postfix(task=task, rejected=st["rejected"], steps_per_s=f"{steps / (time.time() - t0):.0f}",
                             mean_score=f"{np.mean(scores):.2f}" if scores else "-")
             if kept >= need:
@@ -177,23 +229,19 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
 
 
 def _stored(writer: EpisodeWriter) -> list[dict]:
-    return [fmt.read_json(p / fmt.EPISODE_FILE, "episode metadata") for p in sorted(writer.episodes_dir.glob("ep_*"))]
+    return [read_episode_json(p) for p in sorted(writer.episodes_dir.glob("ep_*"))]
 
 
 def main(cfg: DictConfig) -> None:
     from retouch_rl.envs import CONTROL_DT, TASKS
 
     torch.set_num_threads(1)
-    if not cfg.get("out"):
-        raise ValueError("out: expected the dataset folder to write, e.g. out=data/xht_sim")
-    if int(cfg.episodes) < 1:
-        raise ValueError(f"episodes: expected >= 1 per task, got {cfg.episodes}")
-    tasks = resolve_tasks(str(cfg.task), str(cfg.setting))
+    tasks = check_config(cfg)  # nothing is written before the whole config passes
     out = Path(cfg.out)
     size = int(cfg.image_size)
-    writer = EpisodeWriter(out, tasks=TASKS, control_dt=CONTROL_DT, views=VIEWS, image_shape=(size, size, 3), layout=builtin_layout())
     state_path = out / STATE_FILE
     state = fmt.read_json(state_path, "collection state") if state_path.exists() else {}
+    writer = EpisodeWriter(out, tasks=TASKS, control_dt=CONTROL_DT, views=VIEWS, image_shape=(size, size, 3), layout=builtin_layout())
     total = len(tasks) * int(cfg.episodes)
     done = sum(min(sum(1 for e in _stored(writer) if e["task"] == t and e["setting"] == cfg.setting), int(cfg.episodes)) for t in tasks)
     summary, failures = {}, []

@@ -1,7 +1,8 @@
 """Print a dataset's tasks, episode counts, steps, bytes on disk, split sizes and statistics.
 
-``retouch-rl dataset-info dir=<dataset folder> [verify=true]``: ``verify`` also checks every stored
-file's crc32 and every taxel/action/proprio value for NaN (a full read of the dataset).
+``retouch-rl dataset-info dir=<dataset folder> [verify=true]``: ``verify`` also checks that episode
+folders hold no unknown file, every stored file's crc32 and every taxel/action/proprio value for
+NaN (a full read of the dataset).
 """
 from __future__ import annotations
 

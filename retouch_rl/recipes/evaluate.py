@@ -18,7 +18,7 @@ from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.collectors.schedules import make_schedule
 from retouch_rl.envs.sensor import SensorConfig
-from retouch_rl.training.runtime import resolve_run_dir, setting_params
+from retouch_rl.training.runtime import check_int, resolve_run_dir, setting_params
 
 POLICIES = ("retouch", "expert")
 
@@ -50,11 +50,19 @@ def policy_factory(cfg: DictConfig):
     return make, f"{model.cfg.variant}-{cfg.schedule}"
 
 
+def check_config(cfg: DictConfig) -> None:
+    """The numbers, before anything loads or is written (one-line errors naming the field)."""
+    if cfg.policy not in POLICIES:
+        raise ValueError(f"policy: expected one of {', '.join(POLICIES)}, got {cfg.policy!r}")
+    for key, minimum in (("rollouts", 1), ("seed", 0), ("image_size", 16), ("videos", 0)):
+        check_int(cfg, key, minimum)
+    check_int(cfg, "max_steps", 1, optional=True)
+
+
 def main(cfg: DictConfig) -> None:
     from retouch_rl.envs import SETTINGS, TASKS
 
-    if cfg.policy not in POLICIES:
-        raise ValueError(f"policy: expected one of {', '.join(POLICIES)}, got {cfg.policy!r}")
+    check_config(cfg)
     tasks = resolve_tasks(OmegaConf.to_object(cfg.tasks) if OmegaConf.is_list(cfg.tasks) else str(cfg.tasks),
                           [t for t in TASKS if t in SETTINGS])
     settings = OmegaConf.to_object(cfg.settings) if OmegaConf.is_list(cfg.settings) else str(cfg.settings)

@@ -100,12 +100,12 @@ def markdown(rows: list[dict]) -> str:
 def main(cfg: DictConfig) -> None:
     jobs = curve_jobs(cfg)
     out = resolve_run_dir(cfg, "learning_curve")
-    out.mkdir(parents=True, exist_ok=True)
     shared = {"rollouts": int(cfg.rollouts), "seed": int(cfg.seed), "image_size": int(cfg.image_size),
               "max_steps": cfg.max_steps, "schedule": str(cfg.schedule), "latency": str(cfg.latency),
               "setting_params": setting_params(cfg)}
     if shared["rollouts"] < 1:
         raise ValueError(f"rollouts: expected >= 1, got {shared['rollouts']}")
+    out.mkdir(parents=True, exist_ok=True)
     workers = max(1, min(int(cfg.workers), len(jobs)))
     print(f"learning-curve: {len(jobs)} snapshots, {shared['rollouts']} rollouts per task, {workers} processes")
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:

@@ -7,6 +7,8 @@ three-head objective (or the single-head ablation). The six diagnostics of SPEC 
 held-out split every ``eval_every`` steps and at the end. Outputs in the run folder:
 ``encoder.safetensors`` (heads dropped; pass it to ``retouch-rl train tpe_init=...``),
 ``diagnostics.json``, ``loss_curves.png``, ``patch_reconstruction.png`` (Fig. 5), checkpoints, logs.
+``resume=true``/``extend=true`` follow the train recipe's contract: the whole config is checked
+and a resume accepted before anything is written.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ import math
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from retouch_rl.atomic import write_text_atomic
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.action_expert import tpe_config
 from retouch_rl.objectives.tpe_pretraining import TPEPretrainConfig, TPEPretrainLoss
@@ -23,12 +26,14 @@ from retouch_rl.schema import Keys
 from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import plain
 from retouch_rl.training.data import open_dataset, task_selection
-from retouch_rl.training.logging import RunLogger
+from retouch_rl.training.logging import RunLogger, check_backends
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_patch_reconstruction
-from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads
+from retouch_rl.training.runtime import (
+    check_int, check_loop_config, check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads,
+)
 from retouch_rl.training.tpe_frames import TPEFrameLoader
-from retouch_rl.training.trainer import LoopConfig, Trainer
+from retouch_rl.training.trainer import LoopConfig, Trainer, load_for_resume
 
 
 def make_loss(cfg: DictConfig, dataset) -> TPEPretrainLoss:
@@ -50,8 +55,18 @@ def heldout_frames(dataset, cfg: DictConfig) -> torch.Tensor:
     return torch.cat([loader.get_batch(k)[Keys.TACTILE].flatten(0, 1) for k in range(batches)])
 
 
-def main(cfg: DictConfig) -> None:
+def check_config(cfg: DictConfig) -> None:
+    """Every field, before anything is read or written (one-line errors naming the field)."""
     TPEPretrainConfig(**OmegaConf.to_container(cfg.pretrain_tpe_loss, resolve=True))  # bad loss config fails first
+    PolicyConfig.from_dict(cfg.model)
+    check_loop_config(cfg)
+    check_int(cfg, "frames.history", 1)
+    check_int(cfg, "frames.future", 1)
+    check_backends(cfg.logger)
+
+
+def main(cfg: DictConfig) -> None:
+    check_config(cfg)
     set_threads(cfg.get("num_threads"))
     ctx = D.init_distributed(cfg.device)
     run_dir = resolve_run_dir(cfg, "pretrain_tpe")
@@ -60,14 +75,18 @@ def main(cfg: DictConfig) -> None:
     seed_everything(cfg.seed)
     loss = make_loss(cfg, dataset).to(ctx.device)
     heldout = heldout_frames(dataset, cfg).to(ctx.device)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    ckpt, extend = None, bool(cfg.get("extend"))
+    if resume_from is not None:  # accepted or refused before the run record is touched
+        ckpt = load_for_resume(resume_from, identity(loss, dataset), ctx.world_size, resolved, extend)
     if ctx.is_main:
         save_config(cfg, run_dir)
-    resolved = OmegaConf.to_container(cfg, resolve=True)
-    logger = RunLogger(cfg.logger, run_dir, f"pretrain_tpe-{loss.cfg.heads}", enabled=ctx.is_main, config=resolved)
+    logger = RunLogger(cfg.logger, run_dir, f"pretrain_tpe-{loss.cfg.heads}", enabled=ctx.is_main, config=resolved,
+                       run_ids=ckpt.get("logger") if ckpt else None)
     try:
         trainer = make_trainer(cfg, ctx, dataset, loss, heldout, run_dir, logger, resolved)
-        if resume_from is not None:
-            trainer.resume(resume_from)
+        if ckpt is not None:
+            trainer.resume(resume_from, checkpoint=ckpt, extend=extend)
         trainer.run()
         if ctx.is_main:
             finish(trainer, loss, heldout, dataset, run_dir)
@@ -75,6 +94,12 @@ def main(cfg: DictConfig) -> None:
     finally:
         logger.close()
         D.shutdown(ctx, clean=False)
+
+
+def identity(loss: TPEPretrainLoss, dataset) -> dict:
+    """What a checkpoint must match to be resumed by this run (see ``load_checkpoint``)."""
+    return {"model_config": plain({"encoder": loss.encoder.cfg.__dict__, "loss": loss.cfg.__dict__}),
+            "layout": dataset.layout.fingerprint(), "split_id": dataset.split_id}
 
 
 def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, loss: TPEPretrainLoss, heldout: torch.Tensor,
@@ -90,8 +115,7 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, loss: TPEPretrain
                    check_ranks_every=cfg.check_ranks_every),
         model=loss, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=loader.batches, ctx=ctx,
         run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
-        identity={"model_config": plain({"encoder": loss.encoder.cfg.__dict__, "loss": loss.cfg.__dict__}),
-                  "layout": dataset.layout.fingerprint(), "split_id": dataset.split_id},
+        identity=identity(loss, dataset),
         evaluate=lambda step: {f"diag/{k}": v for k, v in loss.diagnostics(heldout).items()},
         extra_state=lambda: {"config": plain(resolved)},
     )
@@ -104,7 +128,8 @@ def finish(trainer: Trainer, loss: TPEPretrainLoss, heldout: torch.Tensor, datas
     diag = {k[5:]: v for k, v in trainer.logger.history.points.items() if k.startswith("diag/")}
     # NaN (e.g. no active patch in the held-out frames) becomes null: diagnostics.json stays strict JSON
     final = {k: (None if math.isnan(v[-1][1]) else v[-1][1]) for k, v in diag.items()}
-    (run_dir / "diagnostics.json").write_text(json.dumps({"step": trainer.step, "heads": loss.cfg.heads, **final}, indent=2))
+    write_text_atomic(run_dir / "diagnostics.json", json.dumps({"step": trainer.step, "heads": loss.cfg.heads, **final},
+                                                               indent=2))
     plot_loss_curves(trainer.logger.history, run_dir / "loss_curves.png")
     loss.eval()
     pred, targets = loss.predict(heldout)

@@ -52,6 +52,24 @@ def run_stage(recipe: str, overrides: list[str]) -> float:
     return time.monotonic() - start
 
 
+def check_config(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
+    """Every stage's composed config through that recipe's own ``check_config``, and the evaluation's
+    numbers, before the first stage writes anything: a bad value fails in seconds, not after the
+    collection. Returns the stages' overrides."""
+    from retouch_rl.training.runtime import check_int
+
+    stages = stage_overrides(cfg, out)
+    for recipe, overrides in stages.items():
+        try:
+            importlib.import_module(f"retouch_rl.recipes.{recipe}").check_config(compose(recipe, overrides))
+        except ValueError as err:
+            raise ValueError(f"stage {recipe.replace('_', '-')}: {err}") from err
+    for key, minimum in (("rollouts", 1), ("videos", 0), ("num_threads", 1)):
+        check_int(cfg, key, minimum)
+    check_int(cfg, "max_steps", 1, optional=True)
+    return stages
+
+
 def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
     """The command line of each training stage."""
     demos, tpe, train = out / "demos", out / "pretrain_tpe", out / "train"
@@ -109,11 +127,12 @@ def evaluate_schedules(cfg: DictConfig, out: Path) -> list[ScoreTable]:
 def main(cfg: DictConfig) -> None:
     import torch
 
-    torch.set_num_threads(int(cfg.num_threads))
     out = resolve_run_dir(cfg, "quickstart")  # out_dir, else the run folder: never the current directory
+    stages = check_config(cfg, out)
+    torch.set_num_threads(int(cfg.num_threads))
     out.mkdir(parents=True, exist_ok=True)
     times = {}
-    for recipe, overrides in stage_overrides(cfg, out).items():
+    for recipe, overrides in stages.items():
         times[recipe] = run_stage(recipe, overrides)
     start = time.monotonic()
     tables = evaluate_schedules(cfg, out)

@@ -5,7 +5,10 @@
 Both experts' Tactile-Patch Encoders start from stage 1 (``tpe_init=<run>/encoder.safetensors``)
 and stay frozen for ``freeze_tpe_steps`` (*paper* 5k); AdamW + warmup + cosine; bf16 autocast on
 GPUs that have it, float32 on CPU; optional EMA; ``resume=true out_dir=<run>`` continues a killed
-run step for step; under ``torchrun`` it trains with DDP. Outputs in the run folder: ``config.yaml``,
+run step for step (or refuses, naming the config fields that differ from the checkpoint's), and
+``extend=true`` with it continues to a new ``steps`` budget (``Trainer``'s schedule rule); under
+``torchrun`` it trains with DDP. The whole config is checked and the resume accepted before
+anything is written: a refused run leaves the run folder as it was. Outputs in the run folder: ``config.yaml``,
 ``checkpoints/{last,final}.pt``, ``policy.safetensors`` (deployable FAE), ``loss_curves.png``, logs,
 and with ``snapshot_every`` the deployable policy along the way (``snapshots/``, for learning curves).
 """
@@ -24,12 +27,15 @@ from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import plain
 from retouch_rl.training.data import batches_from, heldout_batches, heldout_starts, open_dataset, train_loader
 from retouch_rl.training.ema import EMA
-from retouch_rl.training.logging import RunLogger
+from retouch_rl.training.logging import RunLogger, check_backends
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_validation
 from retouch_rl.training.snapshots import keep_snapshot
-from retouch_rl.training.runtime import check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads
-from retouch_rl.training.trainer import LoopConfig, Trainer
+from retouch_rl.training.runtime import (
+    check_float, check_int, check_loop_config, check_run_dir, resolve_run_dir, save_config, seed_everything,
+    set_threads,
+)
+from retouch_rl.training.trainer import LoopConfig, Trainer, load_for_resume
 from retouch_rl.training.validation import start_metrics, validation_metrics
 
 
@@ -71,8 +77,19 @@ def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.dev
     return evaluate
 
 
-def main(cfg: DictConfig) -> None:
+def check_config(cfg: DictConfig) -> None:
+    """Every field, before anything is read or written (one-line errors naming the field)."""
     PolicyConfig.from_dict(cfg.model, cfg.variant)  # an unknown variant or field fails first
+    check_loop_config(cfg)
+    check_int(cfg, "freeze_tpe_steps", 0)
+    check_int(cfg, "snapshot_every", 0, optional=True)
+    check_float(cfg, "state_noise", 0.0)
+    check_float(cfg, "ema.decay", 0.0, 1.0, high_open=True)
+    check_backends(cfg.logger)
+
+
+def main(cfg: DictConfig) -> None:
+    check_config(cfg)
     set_threads(cfg.get("num_threads"))
     ctx = D.init_distributed(cfg.device)
     run_dir = resolve_run_dir(cfg, "train")
@@ -80,15 +97,18 @@ def main(cfg: DictConfig) -> None:
     dataset = open_dataset(cfg.data)
     seed_everything(cfg.seed)
     policy = make_policy(cfg, dataset).to(ctx.device)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    ckpt = None
+    if resume_from is not None:  # accepted or refused before the run record is touched
+        ckpt = load_for_resume(resume_from, identity(policy, dataset), ctx.world_size, resolved, bool(cfg.get("extend")))
     if ctx.is_main:
         save_config(cfg, run_dir)
-    resolved = OmegaConf.to_container(cfg, resolve=True)
     logger = RunLogger(cfg.logger, run_dir, f"train-{policy.cfg.name}-{policy.cfg.variant}", enabled=ctx.is_main,
-                       config=resolved)
+                       config=resolved, run_ids=ckpt.get("logger") if ckpt else None)
     try:
         trainer = make_trainer(cfg, ctx, dataset, policy, run_dir, logger, resolved)
-        if resume_from is not None:
-            trainer.resume(resume_from)
+        if ckpt is not None:
+            trainer.resume(resume_from, checkpoint=ckpt, extend=bool(cfg.get("extend")))
         trainer.run()
         if ctx.is_main:
             finish(trainer, policy, run_dir)
@@ -96,6 +116,12 @@ def main(cfg: DictConfig) -> None:
     finally:
         logger.close()
         D.shutdown(ctx, clean=False)
+
+
+def identity(policy: ReTouchPolicy, dataset) -> dict:
+    """What a checkpoint must match to be resumed by this run (see ``load_checkpoint``)."""
+    return {"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
+            "split_id": dataset.split_id}
 
 
 def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPolicy, run_dir, logger: RunLogger,
@@ -115,8 +141,7 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPo
                    best_metric=cfg.get("best_metric"), snapshot_every=int(cfg.get("snapshot_every") or 0)),
         model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=batches_from(loader),
         ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
-        identity={"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
-                  "split_id": dataset.split_id},
+        identity=identity(policy, dataset),
         ema=ema,
         generators={"loss": loss.generator, **({"state_noise": loss.state_generator} if cfg.state_noise else {})},
         evaluate=make_evaluate(loss, heldout_batches(dataset, cfg.batch_size, cfg.eval_batches), cfg.seed, ctx.device,

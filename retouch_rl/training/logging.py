@@ -4,10 +4,17 @@ Backends come from the ``logger`` config group: ``backends: [wandb, csv]`` etc. 
 offline mode unless ``wandb.offline=false``: nothing needs the network; ``wandb sync <run>/wandb``
 uploads later. Only rank 0 logs. The in-memory :class:`MetricHistory` is stored in checkpoints, so
 plots after a resumed run cover the whole run.
+
+A resumed run logs into the same wandb run: each checkpoint stores the run id
+(:meth:`RunLogger.run_ids`) and the resume passes it back (``run_ids=``), so ``wandb sync`` puts
+both parts under one run; the steps the killed run logged past its checkpoint are logged again
+with the same values (the resume is exact), and wandb keeps one point per step. The CSV files are
+cut back to the checkpoint's step (:meth:`RunLogger.rewind`).
 """
 from __future__ import annotations
 
 import os
+import secrets
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -43,14 +50,22 @@ class MetricHistory:
             self.points[k] = [p for p in pts if upto_step is None or p[0] <= upto_step]
 
 
-def make_torchrl_loggers(cfg: Mapping[str, Any], run_dir: Path, exp_name: str, config: dict | None = None) -> list:
-    """Build the configured ``torchrl.record.loggers`` instances, writing under ``run_dir``."""
-    from torchrl.record.loggers import CSVLogger, WandbLogger
-
-    run_dir, out = Path(run_dir), []
+def check_backends(cfg: Mapping[str, Any]) -> None:
+    """An unknown backend fails before the run writes anything."""
     for name in cfg.get("backends", []):
         if name not in BACKENDS:
             raise ValueError(f"logger.backends: unknown backend {name!r}; expected some of {list(BACKENDS)}")
+
+
+def make_torchrl_loggers(cfg: Mapping[str, Any], run_dir: Path, exp_name: str, config: dict | None = None,
+                         wandb_id: str | None = None) -> list:
+    """Build the configured ``torchrl.record.loggers`` instances, writing under ``run_dir``;
+    ``wandb_id`` is the wandb run to log into (resumed when it exists)."""
+    from torchrl.record.loggers import CSVLogger, WandbLogger
+
+    check_backends(cfg)
+    run_dir, out = Path(run_dir), []
+    for name in cfg.get("backends", []):
         if name == "csv":
             out.append(CSVLogger(exp_name=exp_name, log_dir=str(run_dir / "csv")))
         if name == "wandb":
@@ -58,7 +73,7 @@ def make_torchrl_loggers(cfg: Mapping[str, Any], run_dir: Path, exp_name: str, c
             os.environ.setdefault("WANDB_SILENT", "true")
             out.append(WandbLogger(exp_name=exp_name, offline=bool(w.get("offline", True)), save_dir=str(run_dir),
                                    project=w.get("project", "retouch-rl"), config=config,
-                                   log_env_packages=False))
+                                   log_env_packages=False, id=wandb_id))
     return out
 
 
@@ -66,10 +81,18 @@ class RunLogger:
     """Fan metrics out to the backends and keep the history. Inactive on ranks other than 0."""
 
     def __init__(self, cfg: Mapping[str, Any], run_dir: Path, exp_name: str, enabled: bool = True,
-                 config: dict | None = None):
+                 config: dict | None = None, run_ids: Mapping[str, str] | None = None):
         self.enabled = enabled
         self.history = MetricHistory()
-        self.backends = make_torchrl_loggers(cfg, run_dir, exp_name, config) if enabled else []
+        wandb_id = (run_ids or {}).get("wandb") or None
+        if "wandb" in cfg.get("backends", []) and wandb_id is None:
+            wandb_id = secrets.token_hex(4)  # wandb's own ids are 8 characters of [0-9a-z]
+        self.wandb_id = wandb_id
+        self.backends = make_torchrl_loggers(cfg, run_dir, exp_name, config, wandb_id) if enabled else []
+
+    def run_ids(self) -> dict[str, str]:
+        """What a resume needs to continue this run's logs (stored in every checkpoint)."""
+        return {"wandb": self.wandb_id} if self.wandb_id else {}
 
     def log(self, metrics: Mapping[str, float], step: int) -> None:
         if not self.enabled:

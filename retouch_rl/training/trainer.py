@@ -17,7 +17,16 @@ adds the time before its checkpoint): what a learning curve puts on its x axis.
 
 Resume restores every state, opens a fresh iterator at the stored position (the data loader's
 batch ``k`` is a pure function of its seed and ``k``), then restores all RNGs, so the continued
-loss curve equals an uninterrupted run's step for step.
+loss curve equals an uninterrupted run's step for step. The recipes first check, with
+:func:`load_for_resume` and before writing anything, that the run's config is the checkpoint's
+(``checkpoint.check_resume_config``): a resume reproduces the interrupted run or is refused.
+
+``extend=True`` continues a run (finished or not) to a new ``total_steps``. Schedule rule: the
+warmup + cosine is re-stretched to the new total, i.e. from the checkpoint's step on, the lr is the
+one a run planned with the new total from the start would have there (a finished run at lr_final,
+extended to twice its steps, continues at the cosine's midpoint and decays to lr_final again at
+the new end). Everything else (weights, optimizer moments, RNG streams, data position) carries
+on as in a plain resume, so an extended run is as deterministic as any other.
 """
 from __future__ import annotations
 
@@ -30,8 +39,13 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from torch import nn
 
+from retouch_rl.atomic import remove_stale_temps
+from retouch_rl.integrity import load_state_checked
 from retouch_rl.training import distributed as D
-from retouch_rl.training.checkpoint import capture_rng, load_checkpoint, restore_rng, save_checkpoint
+from retouch_rl.training.checkpoint import (
+    CheckpointMismatchError, capture_rng, check_resume_config, load_checkpoint,
+    restore_rng, save_checkpoint,
+)
 from retouch_rl.training.ema import EMA
 from retouch_rl.training.logging import RunLogger, progress
 from retouch_rl.training.nan_guard import NonFiniteLossError, check_finite
@@ -54,6 +68,13 @@ class LoopConfig:
     def __post_init__(self) -> None:
         if self.total_steps < 1:
             raise ValueError(f"total_steps: expected >= 1, got {self.total_steps}")
+        if self.log_every < 1:
+            raise ValueError(f"log_every: expected >= 1, got {self.log_every}")
+        if not self.grad_clip > 0 or self.grad_clip == float("inf"):  # NaN fails both; <= 0 would ascend or stall
+            raise ValueError(f"grad_clip: expected a finite number > 0, got {self.grad_clip}")
+        if self.ckpt_every < 0 or self.eval_every < 0 or self.check_ranks_every < 0:
+            raise ValueError(f"ckpt_every, eval_every, check_ranks_every: expected >= 0 (0: off), got "
+                             f"{self.ckpt_every}, {self.eval_every}, {self.check_ranks_every}")
         if self.ckpt_every and self.ckpt_every % self.log_every:
             # a resume starts at a checkpoint; it must also start a fresh logging window
             raise ValueError(f"ckpt_every ({self.ckpt_every}) must be a multiple of log_every ({self.log_every})")
@@ -79,6 +100,19 @@ def preserved_rng() -> Iterator[None]:
         yield
     finally:
         restore_rng(state)
+
+
+def load_for_resume(path: str | Path, identity: Mapping[str, Any], world_size: int, config: Mapping[str, Any],
+                    extend: bool = False) -> dict:
+    """Load and check the checkpoint a recipe resumes from, before the run writes anything: its
+    digest, model config, layout, data split, world size and run config must all fit (see module doc)."""
+    ckpt = load_checkpoint(path, **{k: identity.get(k) for k in ("model_config", "layout", "split_id")})
+    if ckpt.get("world_size", 1) != world_size:
+        # each rank's shard and noise stream depend on the world size: the run would not continue
+        raise CheckpointMismatchError(f"resume: checkpoint {path} was written with world_size {ckpt.get('world_size')}, "
+                                      f"this run has {world_size}; resume with the same number of ranks")
+    check_resume_config(ckpt, path, config, extend)
+    return ckpt
 
 
 class _LossTerms(nn.Module):
@@ -130,6 +164,8 @@ class Trainer:
         self.batches = 0  # batches drawn from the iterator
         self._iter: Iterator | None = None
         self._clock = time.perf_counter()  # minutes() counts from here (moved back on resume)
+        self._good: Path | None = None  # a checkpoint known to hold a finite, trainable state
+        self._resumed_from: Path | None = None
 
     def minutes(self) -> float:
         """Wall-clock minutes of this run so far, the time before a resume included."""
@@ -153,28 +189,34 @@ class Trainer:
             "world_size": self.ctx.world_size,
             "history": self.logger.history.state_dict(),
             "extra": self.extra_state() if self.extra_state else {},
+            "logger": self.logger.run_ids(),  # a resume logs into the same wandb run
             **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")},
         }
 
     def save(self, name: str = "last.pt") -> Path | None:
         rng = D.gather_objects(capture_rng(self.generators), self.ctx)  # every rank takes part
-        if not self.ctx.is_main:  # rank 0 writes; the others hold identical weights
-            return None
-        return save_checkpoint(self.ckpt_dir / name, self.state(rng))
+        written = save_checkpoint(self.ckpt_dir / name, self.state(rng)) if self.ctx.is_main else None
+        if name == "last.pt":  # rank 0 wrote it; the others hold identical weights
+            self._good = self.last_path  # saved after a finite step: the guard runs before every update
+        return written
 
-    def resume(self, path: str | Path | None = None) -> None:
-        """Restore everything from ``path`` (default: this run's ``last.pt``)."""
-        ckpt = load_checkpoint(path or self.last_path, **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")})
+    def resume(self, path: str | Path | None = None, *, checkpoint: Mapping[str, Any] | None = None,
+               extend: bool = False) -> None:
+        """Restore everything from ``path`` (default: this run's ``last.pt``); ``checkpoint`` is
+        that file already loaded by :func:`load_for_resume`. ``extend``: see the module doc."""
+        path = Path(path or self.last_path)
+        ckpt = checkpoint if checkpoint is not None else load_checkpoint(
+            path, **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")})
         if ckpt.get("world_size", 1) != self.ctx.world_size:
-            # each rank's shard and noise stream depend on the world size: the run would not continue
-            raise ValueError(f"resume: checkpoint written with world_size {ckpt.get('world_size')}, "
-                             f"this run has {self.ctx.world_size}; resume with the same number of ranks")
-        self.model.load_state_dict(ckpt["model"])
+            raise CheckpointMismatchError(f"resume: checkpoint {path} was written with world_size "
+                                          f"{ckpt.get('world_size')}, this run has {self.ctx.world_size}")
+        load_state_checked(self.model, ckpt["model"], path)
         self.optimizer.load_state_dict(ckpt["optimizer"])
         self.scheduler.load_state_dict(ckpt["scheduler"])
+        self._fit_schedule(path, int(ckpt["step"]), extend)
         if self.ema is not None:
             if ckpt["ema"] is None:
-                raise ValueError(f"resume: {path or self.last_path} has no EMA state but this run has ema.enabled=true")
+                raise ValueError(f"resume: {path} has no EMA state but this run has ema.enabled=true")
             self.ema.load_state_dict(ckpt["ema"])
         self.step, self.batches = int(ckpt["step"]), int(ckpt["batches"])
         self._clock = time.perf_counter() - 60.0 * float(ckpt.get("minutes", 0.0))  # older checkpoints: from now
@@ -183,6 +225,24 @@ class Trainer:
             self.logger.rewind(self.step)
         self._iter = self.make_batches(self.batches)  # the iterator position
         restore_rng(ckpt["rng"][self.ctx.rank], self.generators)  # after opening the iterator, which may draw
+        self._resumed_from, self._good = path, None
+
+    def _fit_schedule(self, path: Path, step: int, extend: bool) -> None:
+        """The loaded schedule must be planned for ``total_steps``; ``extend`` re-stretches it to it."""
+        sched, total = self.scheduler, self.cfg.total_steps
+        planned = {getattr(f, "total_steps", total) for f in getattr(sched, "lr_lambdas", [])}
+        if not extend:
+            if planned - {total}:
+                raise CheckpointMismatchError(f"resume: checkpoint {path} plans its lr schedule over "
+                                              f"{sorted(planned)} steps, this run over {total}; pass extend=true")
+            return
+        if total <= step:
+            raise CheckpointMismatchError(f"extend=true: total steps {total} must exceed the checkpoint's step {step} ({path})")
+        for f in sched.lr_lambdas:
+            f.total_steps = total
+        for group, base, f in zip(self.optimizer.param_groups, sched.base_lrs, sched.lr_lambdas):
+            group["lr"] = base * f(sched.last_epoch)  # the lr of the coming step, as LambdaLR.step sets it
+        sched._last_lr = [g["lr"] for g in self.optimizer.param_groups]
 
     # ---- one step -------------------------------------------------------------------------------
     def _next_batch(self) -> Any:
@@ -193,8 +253,11 @@ class Trainer:
         return batch.to(self.ctx.device) if hasattr(batch, "to") else batch
 
     def _stop_if_nonfinite(self, terms: Mapping[str, torch.Tensor]) -> None:
+        note = ""
+        if self._good is None and self._resumed_from is not None:  # the resumed state itself gave it
+            note = f"; this is the first step after resuming from {self._resumed_from}, which holds that state"
         try:
-            check_finite(terms, self.step, str(self.last_path) if self.last_path.exists() else None)
+            check_finite(terms, self.step, str(self._good) if self._good is not None else None, note)
             local = None
         except NonFiniteLossError as e:
             local = e
@@ -218,6 +281,8 @@ class Trainer:
         params = [p for g in self.optimizer.param_groups for p in g["params"]]
         gnorm = torch.nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
         self._stop_if_nonfinite({"grad_norm": gnorm})
+        if self._good is None:
+            self._good = self._resumed_from  # it gave a finite step: it is a good checkpoint
         self.optimizer.step()
         self.scheduler.step()
         if self.ema is not None:
@@ -279,6 +344,9 @@ class Trainer:
         cfg, window, last = self.cfg, [], {}
         if self.step == 0:
             self._clock = time.perf_counter()
+        if self.ctx.is_main:
+            for name in ("last.pt", "best.pt", "final.pt"):  # temp files of a save a kill interrupted
+                remove_stale_temps(self.ckpt_dir / name)
         bar = progress(cfg.total_steps, self.step, desc="train", enabled=cfg.progress and self.ctx.is_main)
         try:
             while self.step < cfg.total_steps:

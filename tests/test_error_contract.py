@@ -1,0 +1,175 @@
+"""The error contract, in one place: every bad input a user can hand the CLI ends in exit status 2,
+one stderr line naming the field or file, no traceback, and no file of the user's changed.
+
+The cases are the ones a fuzzing pass of the landed code found as tracebacks, silent acceptance or
+state that blocked the correct rerun (issue 19). Each runs the real recipe in-process through
+``retouch_rl.cli.main`` against real files: a small generated dataset, a tiny trained run, and
+damaged copies of both.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+
+from retouch_rl.cli import main
+from retouch_rl.data.synthetic import write_synthetic_dataset
+from retouch_rl.recipes import train
+from retouch_rl.training.checkpoint import load_checkpoint, save_checkpoint
+
+TRAIN = ["model=tiny", "optim=tiny", "logger=csv", "device=cpu", "num_threads=1", "batch_size=4", "log_every=1",
+         "ckpt_every=2", "eval_every=0", "eval_batches=1", "freeze_tpe_steps=0", "progress=false"]
+
+
+def _tiny_run(data: Path, out: Path) -> None:
+    with initialize_config_module("retouch_rl.configs", version_base="1.3"):
+        cfg = compose("train", overrides=[*TRAIN, f"data.dir={data}", f"out_dir={out}", "steps=4"])
+    train.main(cfg)
+
+
+def _damaged_checkpoints(world: Path, last: Path) -> None:
+    blob = last.read_bytes()
+    (world / "truncated.pt").write_bytes(blob[: len(blob) // 2])
+    (world / "flipped.pt").write_bytes(blob[:-64] + bytes(b ^ 0x5A for b in blob[-64:]))
+    torch.save({"version": 1, "model": _Payload()}, world / "pickle.pt")
+    ckpt = load_checkpoint(last)
+    first = next(iter(ckpt["model"]))
+    ckpt["model"]["no_such.weight"] = ckpt["model"].pop(first)
+    save_checkpoint(world / "mismatch.pt", {k: v for k, v in ckpt.items() if k not in ("version", "sha256")})
+
+
+def _damaged_exports(world: Path, export: Path) -> None:
+    bad = world / "bad_export"
+    shutil.copytree(export, bad)
+    weights = bad / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    bad_cfg = world / "bad_config_export"
+    shutil.copytree(export, bad_cfg)
+    (bad_cfg / "config.json").write_text("{not json")
+
+
+def _damaged_datasets(world: Path, data: Path) -> None:
+    no_key = world / "stats_missing_key"
+    shutil.copytree(data, no_key)
+    stats = json.loads((no_key / "stats.json").read_text())
+    stats.pop("sha256")
+    stats.pop("taxel_mean")
+    (no_key / "stats.json").write_text(json.dumps(stats))
+    zero = world / "stats_zero_std"
+    shutil.copytree(data, zero)
+    stats = json.loads((zero / "stats.json").read_text())
+    stats.pop("sha256")  # as a hand edit would: the std check itself must catch it
+    stats["taxel_std"] = [0.0 for _ in stats["taxel_std"]]
+    (zero / "stats.json").write_text(json.dumps(stats))
+    flipped = world / "edited_meta"
+    shutil.copytree(data, flipped)
+    meta = json.loads((flipped / "meta.json").read_text())
+    meta["fps"] = meta["fps"] + 1  # parses, plausible, wrong
+    (flipped / "meta.json").write_text(json.dumps(meta))
+    extra = world / "extra_file"
+    shutil.copytree(data, extra)
+    (extra / "episodes" / "ep_000000" / "pickle.pkl").write_bytes(b"\x80\x04K\x01.")
+
+
+class _Payload:
+    """A pickle whose load would create a file: a checkpoint must never run it."""
+
+    def __reduce__(self):
+        return (Path.touch, (Path("PICKLE_RAN"),))
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    world = tmp_path_factory.mktemp("world")
+    data = world / "demos"
+    write_synthetic_dataset(data, num_episodes=9, min_length=20, max_length=30, image_size=32, seed=0)
+    _tiny_run(data, world / "run")
+    _damaged_checkpoints(world, world / "run" / "checkpoints" / "last.pt")
+    _damaged_exports(world, world / "run" / "policy.safetensors")
+    _damaged_datasets(world, data)
+    (world / "afile.txt").write_text("not a folder\n")
+    (world / "bad.yaml").write_text("name: [unclosed\n  fingers: {")
+    (world / "bad.json").write_text('{"name": "x", "fingers": ')
+    return world
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _train(*args: str) -> list[str]:
+    return ["train", *TRAIN, "data.dir={world}/demos", "steps=4", *args]
+
+
+# (case id, argv with {world} for the fixture folder, text the one line must contain)
+CASES = [
+    ("collect-image-size", ["collect", "task=ButtonPress", "episodes=1", "image_size=7", "out={world}/new_demos"],
+     "image_size"),
+    ("collect-out-is-a-file", ["collect", "task=ButtonPress", "episodes=1", "out={world}/afile.txt"], "afile.txt"),
+    ("collect-frames-per-batch", ["collect", "task=ButtonPress", "episodes=1", "frames_per_batch=0",
+                                  "out={world}/new_demos"], "frames_per_batch"),
+    ("train-existing-out-dir", _train("out_dir={world}/run"), "resume=true"),
+    ("train-resume-new-steps", _train("out_dir={world}/run", "resume=true", "steps=6"), "steps"),
+    ("train-resume-new-batch-size", _train("out_dir={world}/run", "resume=true", "batch_size=2"), "batch_size"),
+    ("train-resume-new-seed", _train("out_dir={world}/run", "resume=true", "seed=3"), "seed"),
+    ("train-resume-new-lr", _train("out_dir={world}/run", "resume=true", "optim.lr=0.5"), "optim.lr"),
+    ("train-grad-clip", _train("out_dir={world}/fresh", "optim.grad_clip=-1"), "grad_clip"),
+    ("train-eval-batches", _train("out_dir={world}/fresh", "eval_batches=0"), "eval_batches"),
+    ("train-log-every", _train("out_dir={world}/fresh", "log_every=0"), "log_every"),
+    ("train-steps", _train("out_dir={world}/fresh", "steps=0"), "steps"),
+    ("train-seed", _train("out_dir={world}/fresh", "seed=-1"), "seed"),
+    ("train-data-dir-is-a-file", ["train", *TRAIN, "data.dir={world}/afile.txt", "out_dir={world}/fresh"],
+     "data.dir"),
+    ("train-tpe-init", _train("out_dir={world}/fresh", "tpe_init={world}/afile.txt"), "afile.txt"),
+    ("train-extend-without-resume", _train("out_dir={world}/fresh", "extend=true"), "extend=true"),
+    ("train-resume-other-model", _train("out_dir={world}/run", "resume=true", "model=small"), "model config"),
+    ("pretrain-grad-clip", ["pretrain_tpe", "model=tiny", "logger=csv", "data.dir={world}/demos",
+                            "out_dir={world}/fresh", "optim.grad_clip=-1"], "grad_clip"),
+    ("train-stats-missing-key", ["train", *TRAIN, "data.dir={world}/stats_missing_key", "out_dir={world}/fresh"],
+     "stats.json"),
+    ("train-stats-zero-std", ["train", *TRAIN, "data.dir={world}/stats_zero_std", "out_dir={world}/fresh"],
+     "stats.json"),
+    ("evaluate-truncated-checkpoint", ["evaluate", "checkpoint={world}/truncated.pt", "tasks=ButtonPress",
+                                       "rollouts=1"], "truncated.pt"),
+    ("evaluate-flipped-checkpoint", ["evaluate", "checkpoint={world}/flipped.pt", "tasks=ButtonPress",
+                                     "rollouts=1"], "flipped.pt"),
+    ("evaluate-pickle-checkpoint", ["evaluate", "checkpoint={world}/pickle.pt", "tasks=ButtonPress", "rollouts=1"],
+     "pickle.pt"),
+    ("evaluate-state-dict-mismatch", ["evaluate", "checkpoint={world}/mismatch.pt", "tasks=ButtonPress",
+                                      "rollouts=1"], "mismatch.pt"),
+    ("evaluate-bad-safetensors", ["evaluate", "checkpoint={world}/bad_export", "tasks=ButtonPress", "rollouts=1"],
+     "model.safetensors"),
+    ("evaluate-bad-config-json", ["evaluate", "checkpoint={world}/bad_config_export", "tasks=ButtonPress",
+                                  "rollouts=1"], "config.json"),
+    ("evaluate-max-steps", ["evaluate", "policy=expert", "tasks=ButtonPress", "rollouts=1", "max_steps=-5"],
+     "max_steps"),
+    ("quickstart-stage-value", ["quickstart", "train_steps=0", "out_dir={world}/fresh"], "stage train: steps"),
+    ("quickstart-rollouts", ["quickstart", "rollouts=0", "out_dir={world}/fresh"], "rollouts"),
+    ("layout-malformed-yaml", ["layout-info", "layout={world}/bad.yaml"], "bad.yaml"),
+    ("layout-malformed-json", ["layout-info", "layout={world}/bad.json"], "bad.json"),
+    ("dataset-edited-meta", ["dataset-info", "dir={world}/edited_meta"], "meta.json"),
+    ("collect-unknown-setting-param", ["collect", "task=ButtonPress", "episodes=1", "setting_params={{heigth:0.06}}",
+                                       "out={world}/new_demos"], "heigth"),
+    ("dataset-unknown-file", ["dataset-info", "dir={world}/extra_file", "verify=true"], "pickle.pkl"),
+]
+
+
+@pytest.mark.parametrize("argv, named", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_input_is_one_line_with_exit_2_naming_it_and_changes_nothing(world, argv, named, capsys, tmp_path,
+                                                                        monkeypatch):
+    monkeypatch.chdir(tmp_path)  # Hydra's run folder lands here, outside the world
+    before = _digest(world)
+    code = main([a.format(world=world) for a in argv])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert code == 2, err
+    assert len(err) == 1, err
+    assert named in err[0] and "Traceback" not in err[0], err[0]
+    assert _digest(world) == before, "a refused run changed the user's files"
+    assert not (world / "new_demos").exists() and not (world / "fresh").exists(), "a refused run left a folder"
+    assert not (tmp_path / "PICKLE_RAN").exists() and not (world / "PICKLE_RAN").exists()
