@@ -1,20 +1,30 @@
-"""Collector speed and the sim-time cost of each execution schedule (issue 7, Speed).
+"""Collector speed and the sim-time cost of each execution schedule [issues 7, 20].
 
-    python benchmarks/bench_collector.py [--steps 1200] [--task ButtonPress] [--workers]
+    python benchmarks/bench_collector.py [--steps 600] [--repeats 8] [--task ButtonPress] [--workers]
+    python benchmarks/bench_collector.py --baseline HEAD --skip-schedules   # before / after, same run
 
 Prints three tables:
 1. frames/s of the multi-rate policy (tiny preset, fixed paper latency, 1 env, no rendering: the
    views are blank primed frames) under ``Collector`` (TorchRL's defaults, and its lean options)
    vs hand-written loops making the same env and policy calls (one keeping nothing, one stacking
-   its batches as a collector delivers them), interleaved in the same run, and the ratios
-   (target >= 0.9);
+   its batches as a collector delivers them), and the ratios (target: collector with defaults /
+   stacking loop >= 0.9). The four are timed in rounds, interleaved (each round in a rotated
+   order), so a burst of load lands on all alike; the table gives ms/step min and median over the
+   rounds, and the 1-minute load average before and after;
 2. with ``--workers``: frames/s with 2 workers (``MultiSyncCollector``) vs 1 (``Collector``);
 3. the full model's sim-time cost per 16-step chunk under each schedule, with the paper's fixed
    latency and with the ``small`` preset's measured latency on this machine.
+
+``--baseline <git ref>`` exports that ref's ``retouch_rl`` package (``git archive``, the checkout
+is left alone) into a temporary folder and runs table 1 of this same script against it in a
+subprocess (``PYTHONPATH``), alternating blocks of rounds with the current tree's, and prints both
+side by side.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
 import subprocess
 import sys
@@ -25,6 +35,7 @@ from torchrl.collectors import Collector
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer, TransformedEnv
 
+from baseline import alternate, package_path
 from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, make_collector
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
@@ -32,6 +43,7 @@ from retouch_rl.collectors.schedules import SCHEDULE_NAMES
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.schema import HORIZON, VIEWS, Keys
+
 
 
 def blank_views(size: int) -> TensorDictPrimer:
@@ -71,9 +83,9 @@ def hand_loop(env, policy, steps: int, keep: int = 0) -> float:
 
 # TorchRL's documented speed options for a consumer that copies each batch into its buffer
 # (``return_same_td``), needs no next-step copy of the observations (``compact_obs``) and no
-# trajectory ids (``track_traj_ids``): the multi-rate state makes a step 60 leaves, half of them
-# repeated under "next", and stacking and cloning them is most of the collector's own cost.
+# trajectory ids (``track_traj_ids``).
 LEAN = dict(return_same_td=True, compact_obs=True, track_traj_ids=False)
+BARE, STACKING, DEFAULTS = "hand-written loop, keeps nothing", "hand-written loop, stacks its batches", "Collector, defaults"
 
 
 def collector_run(env, policy, steps: int, frames_per_batch: int, **options) -> float:
@@ -87,28 +99,61 @@ def collector_run(env, policy, steps: int, frames_per_batch: int, **options) -> 
     return fps
 
 
-def collector_vs_loop(task: str, steps: int, repeats: int, frames_per_batch: int = 150) -> None:
+def collector_vs_loop(task: str, steps: int, repeats: int, frames_per_batch: int = 150) -> dict[str, list[float]]:
+    """frames/s of each run, ``repeats`` rounds; round ``r`` runs the four in an order rotated by ``r``."""
     policy = make_policy("tiny")
-    size = policy.policy.cfg.image_size
-    env = make_unrendered_env(task, policy, size)
+    env = make_unrendered_env(task, policy, policy.policy.cfg.image_size)
     hand_loop(env, policy, 50)  # warm-up
+    collector_run(env, policy, frames_per_batch, frames_per_batch)
     runs = {
-        "hand-written loop, keeps nothing": lambda: hand_loop(env, policy, steps),
-        "hand-written loop, stacks its batches": lambda: hand_loop(env, policy, steps, keep=frames_per_batch),
-        "Collector, defaults": lambda: collector_run(env, policy, steps, frames_per_batch),
+        BARE: lambda: hand_loop(env, policy, steps),
+        STACKING: lambda: hand_loop(env, policy, steps, keep=frames_per_batch),
+        DEFAULTS: lambda: collector_run(env, policy, steps, frames_per_batch),
         "Collector, lean options": lambda: collector_run(env, policy, steps, frames_per_batch, **LEAN),
     }
-    fps = {name: [] for name in runs}
-    for _ in range(repeats):  # interleaved, so machine load hits all alike
-        for name, run in runs.items():
-            fps[name].append(run())
+    names = list(runs)
+    fps = {name: [] for name in names}
+    for r in range(repeats):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            fps[name].append(runs[name]())
+    return fps
+
+
+def loop_rows(fps: dict[str, list[float]]) -> list[tuple[str, float, float, float, float]]:
+    """(name, ms/step min, ms/step median, / bare loop, / stacking loop), ratios of median frames/s."""
     med = {name: statistics.median(v) for name, v in fps.items()}
-    bare, kept = med["hand-written loop, keeps nothing"], med["hand-written loop, stacks its batches"]
-    print(f"\n| tiny, fixed latency, 1 env, no rendering, {frames_per_batch} frames/batch | frames/s (median of {repeats}) "
-          "| / bare loop | / stacking loop |")
-    print("|---|---|---|---|")
-    for name, v in med.items():
-        print(f"| {name} | {v:.1f} | {v / bare:.3f} | {v / kept:.3f} |")
+    return [(name, 1e3 / max(v), 1e3 / med[name], med[name] / med[BARE], med[name] / med[STACKING])
+            for name, v in fps.items()]
+
+
+def print_loop_table(fps: dict[str, list[float]], frames_per_batch: int, load: tuple[float, float]) -> None:
+    n = len(fps[BARE])
+    print(f"\ntiny, fixed latency, 1 env, no rendering, {frames_per_batch} frames/batch, {n} interleaved rounds, "
+          f"load_avg_1min before={load[0]:.2f} after={load[1]:.2f}")
+    print("| run | ms/step min | ms/step median | frames/s (median) | / bare loop | / stacking loop |")
+    print("|---|---|---|---|---|---|")
+    for name, lo, med, bare, kept in loop_rows(fps):
+        print(f"| {name} | {lo:.3f} | {med:.3f} | {1e3 / med:.1f} | {bare:.3f} | {kept:.3f} |")
+
+
+def side_by_side(args, blocks: int = 2) -> tuple[dict, dict]:
+    """The current tree and ``args.baseline``, alternating ``blocks`` subprocess runs of each."""
+    flags = ["--loop-json", "--task", args.task, "--steps", str(args.steps), "--repeats", str(max(1, -(-args.repeats // blocks)))]
+    now, before = alternate(__file__, args.baseline, flags, blocks)
+    merge = lambda parts: {k: [x for p in parts for x in p["fps"][k]] for k in parts[0]["fps"]}  # noqa: E731
+    return merge(now), merge(before)
+
+
+def print_side_by_side(args, now: dict, before: dict, load: tuple[float, float]) -> None:
+    ref = args.baseline
+    print(f"\ntiny, fixed latency, 1 env, no rendering, 150 frames/batch, {len(now[BARE])} rounds each, "
+          f"{ref} and this tree alternating, load_avg_1min before={load[0]:.2f} after={load[1]:.2f}")
+    print(f"| run | {ref} ms/step min | median | / bare | / stacking | this tree ms/step min | median | / bare "
+          f"| / stacking | frames/s after / before |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for (name, blo, bmed, bbare, bkept), (_, lo, med, bare, kept) in zip(loop_rows(before), loop_rows(now)):
+        print(f"| {name} | {blo:.3f} | {bmed:.3f} | {bbare:.3f} | {bkept:.3f} | {lo:.3f} | {med:.3f} | {bare:.3f} "
+              f"| {kept:.3f} | {bmed / med:.3f} |")
 
 
 def worker_fps(kind: str, workers: int, task: str, frames: int) -> float:
@@ -186,21 +231,35 @@ def schedule_costs(task: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", default="ButtonPress")
-    parser.add_argument("--steps", type=int, default=1200)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--steps", type=int, default=600, help="env steps per timed run (4 batches of 150)")
+    parser.add_argument("--repeats", type=int, default=8, help="interleaved rounds")
+    parser.add_argument("--baseline", default=None, help="a git ref whose package is timed side by side, same run")
     parser.add_argument("--workers", action="store_true", help="also time 2 workers vs 1 (see docs/execution.md)")
     parser.add_argument("--skip-loop", action="store_true")
+    parser.add_argument("--skip-schedules", action="store_true")
     parser.add_argument("--only-workers", choices=("single", "multi_sync"), help=argparse.SUPPRESS)
+    parser.add_argument("--loop-json", action="store_true", help=argparse.SUPPRESS)  # one tree's raw figures
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.only_workers:
         print(worker_fps(args.only_workers, 1 if args.only_workers == "single" else 2, args.task, args.steps))
         return
+    if args.loop_json:
+        fps = collector_vs_loop(args.task, args.steps, args.repeats)
+        print(json.dumps({"package": package_path(), "fps": fps}))
+        return
     if not args.skip_loop:
-        collector_vs_loop(args.task, args.steps, args.repeats)
+        load0 = os.getloadavg()[0]
+        if args.baseline:
+            now, before = side_by_side(args)
+            print_side_by_side(args, now, before, (load0, os.getloadavg()[0]))
+        else:
+            fps = collector_vs_loop(args.task, args.steps, args.repeats)
+            print_loop_table(fps, 150, (load0, os.getloadavg()[0]))
     if args.workers:
         workers_scaling(args.task, args.steps)
-    schedule_costs(args.task)
+    if not args.skip_schedules:
+        schedule_costs(args.task)
 
 
 if __name__ == "__main__":

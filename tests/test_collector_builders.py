@@ -42,7 +42,8 @@ def test_single_collector_runs_the_multirate_policy_with_primed_state():
     (batch,) = collect("single", 1, 1, 24)
     assert batch.batch_size == (24,)
     assert batch[Keys.PHASE][:8].tolist() == [0, 0, 0, 1, 2, 3, 4, 4]  # 3-step full pass, 1-step refine
-    assert batch[Keys.CHUNK].shape == (24, HORIZON, 18) and ("next", Keys.PHASE) in batch.keys(True)
+    assert batch[Keys.CHUNK].shape == (24, HORIZON, 18)
+    assert ("next", Keys.PROPRIO) in batch.keys(True) and ("next", Keys.POLICY) not in batch.keys(True)  # state, once
 
 
 def make_chunks_constant(policy, collector):

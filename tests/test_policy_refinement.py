@@ -124,3 +124,21 @@ def test_refinement_operator_module_matches_policy_refine(policy):
         out = policy.refine(td.clone(), 8)
     assert torch.equal(out[Keys.LATENTS], latents)
     assert torch.equal(out[Keys.CHUNK], policy.denormalize_actions(chunk, td[Keys.CHUNK_STATE]))
+
+
+def test_the_unvalidated_fast_path_gives_the_same_bits_and_skips_only_the_checks(policy):
+    start = example_inputs(policy.cfg, batch=2, seed=3)
+    checked, fast = start.clone(), start.clone()
+    with torch.inference_mode():
+        policy.full_pass(checked, generator=torch.Generator().manual_seed(3))
+        policy.full_pass(fast, generator=torch.Generator().manual_seed(3), validate=False)
+        for offset in (4, 8, 12):
+            policy.refine(checked, offset)
+            policy.refine(fast, offset, validate=False)
+        assert all(torch.equal(checked[k], fast[k]) for k in (Keys.CHUNK, Keys.LATENTS, Keys.NOISE))
+        assert (checked[Keys.CONTEXT] == fast[Keys.CONTEXT]).all()
+        fast[Keys.TACTILE_WINDOW][0, 0, 0, 0, 0] = float("nan")
+        with pytest.raises(ValueError, match="tactile_window.*non-finite"):
+            policy.refine(fast, 4)
+        policy.refine(fast, 4, validate=False)  # the caller vouches for its inputs: no check runs
+

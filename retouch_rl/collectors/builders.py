@@ -9,7 +9,7 @@
 - ``ray``: ``RayCollector`` on a local Ray cluster (``pip install retouch-rl[distributed]``).
 
 Every worker gets its own env factory with its own seed (``seed + worker``), and the factory
-appends the policy's ``TensorDictPrimer``, so the carried state exists in every worker. The
+appends the policy's ``StatePrimer``, so the carried state exists in every worker. The
 returned ``WorkerCollector`` forwards to the TorchRL collector, syncs weights with
 ``sync_weights()`` after an update, and turns a worker crash into an error naming the worker and
 its seed.
@@ -23,7 +23,9 @@ from typing import Any, Callable, Iterator
 
 from tensordict import TensorDictBase
 from torchrl.data import Composite
-from torchrl.envs import EnvBase, TensorDictPrimer, TransformedEnv
+from torchrl.envs import EnvBase, TransformedEnv
+
+from retouch_rl.collectors.multirate_policy import StatePrimer
 
 COLLECTOR_KINDS = ("single", "multi_sync", "multi_async", "distributed", "ray")
 
@@ -99,7 +101,7 @@ class EnvFactory:
                 raise
             raise RuntimeError(f"worker {self.worker} (env seed {self.seed}): {type(err).__name__}: {err}") from err
         if self.primer_spec is not None:
-            env = TransformedEnv(env, TensorDictPrimer(self.primer_spec.clone(), expand_specs=True))
+            env = TransformedEnv(env, StatePrimer(self.primer_spec.clone(), expand_specs=True))
         return env
 
 

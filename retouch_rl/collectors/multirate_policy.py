@@ -10,9 +10,11 @@ any TorchRL collector can run. Per env and per step it:
 3. emits ``action``: the chunk's action at the env's phase, or the held last command.
 
 All state lives in the rollout TensorDict under ``Keys.POLICY`` and is registered with a
-``TensorDictPrimer`` (``make_tensordict_primer()``), so partial resets re-initialise exactly the
-envs that reset. State is written out of place: step tensors share storage, and an in-place write
-would change steps the collector already stored.
+``StatePrimer`` (``make_tensordict_primer()``), so partial resets re-initialise exactly the envs
+that reset. It is env *state*, not an observation: a step holds it once, at the root (the state
+after the step's call), not again under ``"next"``. State is written out of place: step tensors
+share storage, and an in-place write would change steps the collector already stored. A step
+replaces only the entries it changes (most steps: the clock and ``last_action``).
 
 Shapes (B envs; an unbatched env is treated as B = 1):
   in:  ``proprio`` (B, 18), ``tactile_window`` (B, 10, 5, 120, 3), the images / instruction the
@@ -44,6 +46,31 @@ PENDING_LATENTS = (Keys.POLICY, "pending_latents")
 _PASS_KEYS = (Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS, Keys.CHUNK)
 # What ``full_pass``/``refine`` read (the contract); only these are handed to the wrapped policy.
 POLICY_INPUTS = (Keys.IMAGES, Keys.INSTRUCTION, Keys.TASK_ID, Keys.PROPRIO, Keys.TACTILE_WINDOW, Keys.POLICY)
+
+
+class StatePrimer(TensorDictPrimer):
+    """A ``TensorDictPrimer`` whose entries are env *state*, not observations.
+
+    The stock primer registers its entries as observations, so every step repeats them under
+    ``"next"`` (the env carries each into ``"next"``; step_mdp then carries ``"next"`` back to the
+    root) and a collector stacks and copies them twice. The policy's state is an input of the next
+    step, which is what TorchRL's ``state_spec`` describes: its entries live at the root only, and
+    step_mdp keeps them from the root. Reset is unchanged (zeros, and on a partial reset only the
+    envs that reset), so a rollout is the same step for step, with half the leaves.
+    """
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        return observation_spec  # not an observation: nothing under "next"
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        if input_spec["full_state_spec"] is None:
+            input_spec["full_state_spec"] = Composite(shape=input_spec.shape, device=input_spec.device)
+        # The stock primer's observation-spec hook is what adds (and batch-expands) the entries.
+        input_spec["full_state_spec"] = super().transform_observation_spec(input_spec["full_state_spec"])
+        return input_spec
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict  # step_mdp carries the state from the root
 
 
 def clock_key(name: str) -> tuple[str, str]:
@@ -83,6 +110,7 @@ class MultiRatePolicy(TensorDictModuleBase):
         control_dt: float = CONTROL_DT,
         seed: int = 0,
         input_keys: tuple = POLICY_INPUTS,
+        validate: bool = True,
     ) -> None:
         super().__init__()
         for name in ("full_pass", "refine", "state_spec"):
@@ -95,6 +123,9 @@ class MultiRatePolicy(TensorDictModuleBase):
         self.latency = LatencyModel(latency or LatencyConfig(), control_dt)
         self.seed = int(seed)
         self.input_keys = tuple(input_keys)
+        # validate=False: the wrapped policy skips its input checks (ReTouchPolicy's fast path), for
+        # envs whose specs already guarantee the inputs; the results are the same bits.
+        self._call = {} if validate else {"validate": False}
         self._gen: torch.Generator | None = None
         self._state_spec = self._build_state_spec()
         self.in_keys = [Keys.PROPRIO, Keys.TACTILE_WINDOW, *self._state_keys()]
@@ -124,9 +155,9 @@ class MultiRatePolicy(TensorDictModuleBase):
     def _state_keys(self) -> list[tuple[str, ...]]:
         return [k for k in self._state_spec.keys(True, True)]
 
-    def make_tensordict_primer(self) -> TensorDictPrimer:
-        """The primer that creates (and on reset re-zeros) the carried state."""
-        return TensorDictPrimer(self.state_spec(), expand_specs=True)
+    def make_tensordict_primer(self) -> StatePrimer:
+        """The primer that creates (and on reset re-zeros) the carried state, as env state."""
+        return StatePrimer(self.state_spec(), expand_specs=True)
 
     # --- noise ---------------------------------------------------------------------------
     def _noise(self, n: int) -> torch.Tensor:
@@ -147,14 +178,11 @@ class MultiRatePolicy(TensorDictModuleBase):
     # --- one step ------------------------------------------------------------------------
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        unbatched = tensordict.batch_dims == 0
-        work = tensordict.select(*self.input_keys, strict=False)  # shallow: no copy of the tensors
-        work = work.unsqueeze(0) if unbatched else work
-        if work.batch_dims != 1:
+        if tensordict.batch_dims > 1:
             raise ValueError(f"tensordict: expected batch_size (B,) or (), got {tuple(tensordict.batch_size)}")
-        state = work.get(Keys.POLICY).copy()  # shallow: entries get replaced, never written into
-        clock = {n: state.get(clock_key(n)[1]) for n in S.CLOCK_FIELDS}
-        proprio = work.get(Keys.PROPRIO)
+        state = _CarriedState(tensordict.get(Keys.POLICY), unbatched=tensordict.batch_dims == 0)
+        clock = {n: state.get(n) for n in S.CLOCK_FIELDS}
+        proprio = state.lift(tensordict.get(Keys.PROPRIO))
         # The command held while the first chunk is computed is the pose the episode started in.
         last = torch.where(clock["active"][:, None], state.get(LAST_ACTION[1]), proprio)
 
@@ -162,8 +190,8 @@ class MultiRatePolicy(TensorDictModuleBase):
             clock,
             self.schedule,
             on_land=lambda mask: self._land(state, mask),
-            on_full=lambda mask: self._full_pass(work, state, mask),
-            on_refine=lambda offset, mask: self._refine(work, state, offset, mask),
+            on_full=lambda mask: self._full_pass(tensordict, state, mask),
+            on_refine=lambda offset, mask: self._refine(tensordict, state, offset, mask),
         )
         hold = S.holding(clock, self.schedule)
         chunk = state.get(Keys.CHUNK[1])
@@ -173,31 +201,31 @@ class MultiRatePolicy(TensorDictModuleBase):
 
         state.set(LAST_ACTION[1], action)
         for name, value in clock.items():
-            state.set(clock_key(name)[1], value)
-        out = state.empty(recurse=False).set(Keys.POLICY, state).set(Keys.ACTION, action)
-        out = out.squeeze(0) if unbatched else out
-        tensordict.update(out)
-        return tensordict
+            state.set(name, value)
+        state.write_into(tensordict)
+        return tensordict.set(Keys.ACTION, state.lower(action))
 
-    def _land(self, state: TensorDictBase, mask: torch.Tensor) -> None:
+    def _land(self, state: "_CarriedState", mask: torch.Tensor) -> None:
         """Swap the landed refinement results of ``mask`` envs into the current chunk and latents."""
         for key, pending in ((Keys.CHUNK, PENDING_CHUNK), (Keys.LATENTS, PENDING_LATENTS)):
             now = state.get(key[1])
             m = mask.view(-1, *([1] * (now.ndim - 1)))
             state.set(key[1], torch.where(m, state.get(pending[1]), now))
 
-    def _select(self, work: TensorDictBase, state: TensorDictBase, idx: torch.Tensor | None) -> TensorDictBase:
-        """The envs ``idx`` of the policy inputs, with the current (partly updated) state."""
-        view = work.copy().set(Keys.POLICY, state.copy())
+    def _select(self, tensordict: TensorDictBase, state: "_CarriedState", idx: torch.Tensor | None) -> TensorDictBase:
+        """The envs ``idx`` of the policy inputs (batched), with the current (partly updated) state."""
+        work = tensordict.select(*(k for k in self.input_keys if k != Keys.POLICY), strict=False)  # shallow
+        work = work.unsqueeze(0) if state.unbatched else work
+        view = work.set(Keys.POLICY, state.as_tensordict())
         return view if idx is None else view[idx]
 
-    def _full_pass(self, work: TensorDictBase, state: TensorDictBase, due: torch.Tensor) -> int:
+    def _full_pass(self, tensordict: TensorDictBase, state: "_CarriedState", due: torch.Tensor) -> int:
         """Run ``full_pass`` on the ``due`` envs with fresh noise; return its latency in steps."""
         idx = _rows(due)
-        sub = self._select(work, state, idx)
+        sub = self._select(tensordict, state, idx)
         sub.set(Keys.NOISE, self._noise(sub.batch_size[0]))
         start = time.perf_counter()
-        out = self.policy.full_pass(sub)
+        out = self.policy.full_pass(sub, **self._call)
         steps = self.latency.steps(True, time.perf_counter() - start)
         inner = self._state_spec[Keys.POLICY]
         for key in (Keys.CONTEXT, *_PASS_KEYS):
@@ -205,13 +233,56 @@ class MultiRatePolicy(TensorDictModuleBase):
                 state.set(key[1], _scatter(state.get(key[1]), idx, out.get(key)))
         return steps
 
-    def _refine(self, work: TensorDictBase, state: TensorDictBase, offset: int, due: torch.Tensor) -> int:
+    def _refine(self, tensordict: TensorDictBase, state: "_CarriedState", offset: int, due: torch.Tensor) -> int:
         """Run ``refine`` on the ``due`` envs; its result waits as pending until it lands."""
         idx = _rows(due)
-        sub = self._select(work, state, idx)
+        sub = self._select(tensordict, state, idx)
         start = time.perf_counter()
-        out = self.policy.refine(sub, offset, update_latents=self.schedule.update_latents)
+        out = self.policy.refine(sub, offset, update_latents=self.schedule.update_latents, **self._call)
         steps = self.latency.steps(False, time.perf_counter() - start)
         state.set(PENDING_CHUNK[1], _scatter(state.get(PENDING_CHUNK[1]), idx, out.get(Keys.CHUNK)))
         state.set(PENDING_LATENTS[1], _scatter(state.get(PENDING_LATENTS[1]), idx, out.get(Keys.LATENTS)))
         return steps
+
+
+class _CarriedState:
+    """One step's view of the carried state, batched ``(B, ...)`` even for an unbatched env.
+
+    Most steps read the clock, the chunk and the last command and replace only those: an entry is
+    lifted to ``(B, ...)`` when it is read, and only the entries replaced are written back, out of
+    place. The whole state is assembled only for the steps that call the wrapped policy.
+    """
+
+    def __init__(self, stored: TensorDictBase, unbatched: bool) -> None:
+        self.stored, self.unbatched = stored, unbatched
+        self.read: dict[str, Any] = {}  # entries as read, lifted
+        self.new: dict[str, Any] = {}  # entries replaced this step
+
+    def lift(self, value: Any) -> Any:
+        return value.unsqueeze(0) if self.unbatched else value
+
+    def lower(self, value: Any) -> Any:
+        return value.squeeze(0) if self.unbatched else value
+
+    def get(self, name: str) -> Any:
+        if name in self.new:
+            return self.new[name]
+        if name not in self.read:
+            self.read[name] = self.lift(self.stored.get(name))
+        return self.read[name]
+
+    def set(self, name: str, value: Any) -> None:
+        if value is not self.read.get(name):  # a clock field the step left alone stays as stored
+            self.new[name] = value
+
+    def as_tensordict(self) -> TensorDictBase:
+        """All entries, batched, as the wrapped policy reads them (a shallow copy: nothing is written into)."""
+        td = self.lift(self.stored) if self.unbatched else self.stored.copy()
+        for name, value in self.new.items():
+            td.set(name, value)
+        return td
+
+    def write_into(self, tensordict: TensorDictBase) -> None:
+        """Replace (never write into) the entries of ``tensordict`` this step changed."""
+        for name, value in self.new.items():
+            tensordict.set((Keys.POLICY, name), self.lower(value))

@@ -36,7 +36,8 @@ class TactileHandTorchEnv(EnvBase):
         seed: int = 0,
         expert_labels: bool = False,
         cfg: SimConfig | None = None,
-        device: str | torch.device = "cpu",
+        device: str | torch.device | None = None,  # None: CPU tensors with no device tag, so a
+        # Collector with default options (policy device None) need not cast every step's TensorDict
         setting_params: dict | None = None,
     ):
         if int(num_envs) < 1:

@@ -14,6 +14,7 @@ normalized; window ``(B, 10, 5, 120, 3)``; slots ``(B, S, D)``; ``x_t`` ``(B, 16
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -51,8 +52,8 @@ def make_tactile_encoder(cfg: PolicyConfig, layout: TactileLayout | None) -> nn.
     """The tactile encoder of one expert, by variant."""
     kind = cfg.switches.tactile
     tpe_cfg = tpe_config(cfg)
-    if kind == "tpe":
-        return TactilePatchEncoder(tpe_cfg, layout)
+    if kind == "tpe":  # ReTouchPolicy checks the window at its boundary: no second check per call
+        return TactilePatchEncoder(dataclasses.replace(tpe_cfg, validate=False), layout)
     if kind == "flat":
         return FlatTactileEncoder(tpe_cfg, layout, hidden=cfg.flat_hidden)
     if kind == "history_token":

@@ -164,11 +164,11 @@ class ReTouchPolicy(TensorDictModuleBase):
         return chunk * self.action_std + self.action_mean + self._origin(state)
 
     # --- inputs -----------------------------------------------------------------------------------
-    def encode_context(self, td: TensorDict) -> TensorDict:
+    def encode_context(self, td: TensorDict, validate: bool = True) -> TensorDict:
         """Backbone pass: the per-layer K/V cache of ``td``'s images and instruction/task id."""
         images = {}
         for view in self.cfg.views:
-            if (Keys.IMAGES, view) not in td.keys(True):
+            if validate and (Keys.IMAGES, view) not in td.keys(True):
                 raise ValueError(f"images: missing ({Keys.IMAGES!r}, {view!r}), expected (B, H, W, 3) uint8")
             images[view] = td.get((Keys.IMAGES, view))
         batch = td.batch_size[0]
@@ -178,35 +178,42 @@ class ReTouchPolicy(TensorDictModuleBase):
             raise ValueError(f"td: needs {Keys.INSTRUCTION!r} (B strings) or {Keys.TASK_ID!r} (B,)")
         return self.backbone.encode(images, texts, task_id)
 
-    def _proprio(self, td: TensorDict, key=Keys.PROPRIO) -> torch.Tensor:
-        return check_tensor(str(key), td.get(key), (STATE_DIM,), batch_dims=1)
+    def _proprio(self, td: TensorDict, key=Keys.PROPRIO, validate: bool = True) -> torch.Tensor:
+        x = td.get(key)
+        return check_tensor(str(key), x, (STATE_DIM,), batch_dims=1) if validate else x
 
-    def _window(self, td: TensorDict, key=Keys.TACTILE_WINDOW) -> torch.Tensor | None:
+    def _window(self, td: TensorDict, key=Keys.TACTILE_WINDOW, validate: bool = True) -> torch.Tensor | None:
         if not self.uses_tactile:
             return None
+        if not validate:
+            return td.get(key)
         if key not in td.keys(True):
             raise ValueError(f"{key}: missing, expected (B, {HISTORY}, {', '.join(map(str, TACTILE_FRAME))})")
         return check_tensor(str(key), td.get(key), (HISTORY, *TACTILE_FRAME), batch_dims=1)
 
     # --- inference --------------------------------------------------------------------------------
-    def full_pass(self, td: TensorDict, generator: torch.Generator | None = None) -> TensorDict:
+    def full_pass(self, td: TensorDict, generator: torch.Generator | None = None, *, validate: bool = True) -> TensorDict:
         """Backbone + FAE at offset 0. Writes CONTEXT, CHUNK_STATE, NOISE, LATENTS, CHUNK (see schema).
 
         ``Keys.NOISE`` ``(B, 16, 18)`` is used when present; otherwise drawn (seeded by ``generator``).
+        ``validate=False`` skips the checks of keys, shapes and finiteness: for a caller that owns
+        the inputs' specs (a collector's inner loop); the results are the same bits.
         """
-        return _batched(td, lambda t: self._full_pass(t, generator))
+        return _batched(td, lambda t: self._full_pass(t, generator, validate))
 
-    def _full_pass(self, td: TensorDict, generator) -> TensorDict:
+    def _full_pass(self, td: TensorDict, generator, validate: bool) -> TensorDict:
         batch = td.batch_size[0]
-        proprio = self._proprio(td)
-        context = self.encode_context(td)
+        proprio = self._proprio(td, validate=validate)
+        context = self.encode_context(td, validate)
         noise = td.get(Keys.NOISE, None)
         if noise is None:
             noise = sample_noise((batch, HORIZON, STATE_DIM), generator).to(proprio.device)
-        check_tensor(str(Keys.NOISE), noise, (HORIZON, STATE_DIM), batch_dims=1)
+        if validate:
+            check_tensor(str(Keys.NOISE), noise, (HORIZON, STATE_DIM), batch_dims=1)
         offset = offsets_tensor(0, batch)
         latents, chunk = refine_chunk(
-            self.fae, context, self.normalize_state(proprio), self._window(td), None, offset, noise, self.cfg.flow_steps
+            self.fae, context, self.normalize_state(proprio), self._window(td, validate=validate), None, offset, noise,
+            self.cfg.flow_steps,
         )
         td.set(Keys.CONTEXT, context)
         td.set(Keys.CHUNK_STATE, proprio)
@@ -219,24 +226,28 @@ class ReTouchPolicy(TensorDictModuleBase):
         """Same as ``full_pass`` (the start of a chunk)."""
         return self.full_pass(td)
 
-    def refine(self, td: TensorDict, offset: int | torch.Tensor, update_latents: bool = True) -> TensorDict:
+    def refine(self, td: TensorDict, offset: int | torch.Tensor, update_latents: bool = True, *,
+               validate: bool = True) -> TensorDict:
         """FAE only, at ``offset`` (int or ``(B,)``), with the newest ``Keys.TACTILE_WINDOW``.
 
         Writes the regenerated CHUNK (aligned with the chunk start) and, unless the latents are
         fixed (``update_latents=False`` or the ``fixed_latents`` variant), the refined LATENTS.
+        ``validate=False``: as in ``full_pass``.
         """
         update = update_latents and self.cfg.switches.refine_latents
-        return _batched(td, lambda t: self._refine(t, offset, update))
+        return _batched(td, lambda t: self._refine(t, offset, update, validate))
 
-    def _refine(self, td: TensorDict, offset, update: bool) -> TensorDict:
+    def _refine(self, td: TensorDict, offset, update: bool, validate: bool) -> TensorDict:
         batch = td.batch_size[0]
-        for key in (Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS):
-            if key not in td.keys(True):
-                raise ValueError(f"{key}: missing; call full_pass first (refine reads the carried policy state)")
-        raw_state = self._proprio(td, Keys.CHUNK_STATE)
+        if validate:
+            keys = set(td.keys(True))
+            for key in (Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS):
+                if key not in keys:
+                    raise ValueError(f"{key}: missing; call full_pass first (refine reads the carried policy state)")
+        raw_state = self._proprio(td, Keys.CHUNK_STATE, validate)
         state = self.normalize_state(raw_state)
         latents, chunk = refine_chunk(
-            self.fae, td.get(Keys.CONTEXT), state, self._window(td), td.get(Keys.LATENTS),
+            self.fae, td.get(Keys.CONTEXT), state, self._window(td, validate=validate), td.get(Keys.LATENTS),
             offsets_tensor(offset, batch), td.get(Keys.NOISE), self.cfg.flow_steps, update,
         )
         td.set(Keys.LATENTS, latents)
