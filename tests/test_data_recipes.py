@@ -1,11 +1,12 @@
-"""dataset-info and dataset-plot recipes on a small generated dataset."""
+"""dataset-info, dataset-plot, export-lerobot and import-lerobot recipes on a small generated dataset."""
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from retouch_rl.data import write_synthetic_dataset
+from retouch_rl.cli import main as cli
+from retouch_rl.data import DemoDataset, write_synthetic_dataset
 from retouch_rl.data.contact import contact_onset, finger_force_norm
 from retouch_rl.recipes import dataset_info, dataset_plot
 
@@ -54,3 +55,15 @@ def test_contact_onset_is_the_first_frame_over_one_newton():
     assert contact_onset(tactile) == 3
     assert contact_onset(np.zeros((4, 5, 120, 3))) is None
     assert finger_force_norm(tactile)[3, 2] == pytest.approx(np.hypot(0.6, 0.9))
+
+
+def test_export_then_import_from_the_cli_gives_back_the_same_dataset(root, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert cli(["export-lerobot", f"dir={root}", f"out={tmp_path / 'lerobot'}"]) == 0
+    assert (tmp_path / "lerobot" / "meta" / "retouch_rl_checksums.json").is_file()
+    assert cli(["import-lerobot", f"src={tmp_path / 'lerobot'}", f"out={tmp_path / 'back'}"]) == 0
+    a, b = DemoDataset(root), DemoDataset(tmp_path / "back")
+    assert len(a) == len(b) and a.meta.layout_fingerprint == b.meta.layout_fingerprint
+    for e in range(len(a)):
+        assert all(np.array_equal(a.arrays(e)[k], b.arrays(e)[k]) for k in a.arrays(e))
+    assert a.split.split_id == b.split.split_id

@@ -156,6 +156,8 @@ CASES = [
     ("dataset-edited-meta", ["dataset-info", "dir={world}/edited_meta"], "meta.json"),
     ("collect-unknown-setting-param", ["collect", "task=ButtonPress", "episodes=1", "setting_params={{heigth:0.06}}",
                                        "out={world}/new_demos"], "heigth"),
+    ("export-lerobot-existing-out", ["export-lerobot", "dir={world}/demos", "out={world}/demos"], "already exists"),
+    ("import-lerobot-missing-src", ["import-lerobot", "src={world}/no_such", "out={world}/new_demos"], "no_such"),
     ("dataset-unknown-file", ["dataset-info", "dir={world}/extra_file", "verify=true"], "pickle.pkl"),
 ]
 

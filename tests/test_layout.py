@@ -135,3 +135,19 @@ def test_fingerprint_changes_with_the_patch_maps():
 def test_unknown_builtin_layout_lists_the_available_ones():
     with pytest.raises(ValueError, match="retouch_sim_hand"):
         builtin_layout("no_such_hand")
+
+
+def test_the_sample_hand_file_builds_a_policy_that_runs():
+    from pathlib import Path
+
+    from retouch_rl.modules.configuration import PolicyConfig
+    from retouch_rl.modules.policy import ReTouchPolicy, example_inputs
+
+    layout = TactileLayout.from_file(Path(__file__).resolve().parents[1] / "examples" / "my_hand.yaml")
+    assert layout.name == "my_hand" and layout.fingerprint() != builtin_layout().fingerprint()
+    policy = ReTouchPolicy(PolicyConfig.preset("tiny"), layout=layout).eval()
+    td = example_inputs(policy.cfg, 2)
+    with torch.no_grad():
+        policy.full_pass(td)
+        policy.refine(td, 8)
+    assert torch.isfinite(td["policy", "chunk"]).all()

@@ -1,0 +1,36 @@
+"""Write a retouch-rl dataset as a LeRobot v3.0 folder (checksummed, built aside and renamed when complete).
+
+``retouch-rl export-lerobot dir=<dataset> out=<new folder> [video=true]``: see ``docs/dataset.md``
+("LeRobot v3"). The round trip through ``import-lerobot`` gives back an identical dataset.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig
+
+from retouch_rl.training.runtime import check_int
+
+
+def check_config(cfg: DictConfig) -> None:
+    for key in ("dir", "out"):
+        if not cfg.get(key):
+            raise ValueError(f"{key}: expected a folder, e.g. dir=data/xht_sim out=data/xht_sim_lerobot")
+    if Path(str(cfg.out)).exists():
+        raise ValueError(f"out: {cfg.out} already exists; export into a new folder")
+    if not isinstance(cfg.video, bool):
+        raise ValueError(f"video: expected true or false, got {cfg.video!r}")
+    check_int(cfg, "chunks_size", 1)
+    if not isinstance(cfg.data_files_size_in_mb, (int, float)) or cfg.data_files_size_in_mb <= 0:
+        raise ValueError(f"data_files_size_in_mb: expected a number > 0, got {cfg.data_files_size_in_mb!r}")
+
+
+def main(cfg: DictConfig) -> None:
+    from retouch_rl.data import DemoDataset
+    from retouch_rl.data.lerobot_format import export_lerobot
+
+    check_config(cfg)
+    out = export_lerobot(DemoDataset(str(cfg.dir)), str(cfg.out), video=cfg.video,
+                         data_files_size_in_mb=float(cfg.data_files_size_in_mb), chunks_size=int(cfg.chunks_size),
+                         robot_type=str(cfg.robot_type))
+    print(f"wrote {out}")

@@ -1,0 +1,35 @@
+"""Read a LeRobot v3.0 folder into a new retouch-rl dataset (checksums verified; built aside, renamed when complete).
+
+``retouch-rl import-lerobot src=<LeRobot folder> out=<new dataset> [layout=<hand.yaml>] [views=[front,wrist]]``:
+see ``docs/dataset.md`` ("LeRobot v3"). A recording made without retouch-rl's metadata imports
+with the built-in tactile layout unless ``layout`` is given.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, ListConfig
+
+
+def check_config(cfg: DictConfig) -> None:
+    for key in ("src", "out"):
+        if not cfg.get(key):
+            raise ValueError(f"{key}: expected a folder, e.g. src=data/xht_sim_lerobot out=data/xht_sim_back")
+    if not Path(str(cfg.src)).is_dir():
+        raise ValueError(f"src: {cfg.src} is not a folder")
+    out = Path(str(cfg.out))
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ValueError(f"out: {out} exists and is not an empty folder; import into a new one")
+    if cfg.views is not None and not (isinstance(cfg.views, ListConfig) and all(isinstance(v, str) for v in cfg.views)):
+        raise ValueError(f"views: expected a list of view names, e.g. views=[front,wrist], got {cfg.views!r}")
+
+
+def main(cfg: DictConfig) -> None:
+    from retouch_rl.data.lerobot_format import import_lerobot
+    from retouch_rl.layout import TactileLayout
+
+    check_config(cfg)
+    layout = TactileLayout.from_file(str(cfg.layout)) if cfg.layout else None
+    views = list(cfg.views) if cfg.views is not None else None
+    ds = import_lerobot(str(cfg.src), str(cfg.out), layout=layout, views=views)
+    print(f"wrote {ds.root}: {len(ds)} episodes, {ds.num_steps} steps, tasks {list(ds.meta.tasks)}")
