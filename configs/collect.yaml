@@ -4,7 +4,7 @@ defaults:
   - sensor: default   # the tactile skin's errors; sensor=ideal for the true taxel forces
   - _self_
 task: all             # a task name (retouch_rl.envs.TASKS) or all (every implemented task)
-episodes: 10          # successful demonstrations wanted per task; rerunning resumes up to this
+episodes: 10          # successful demonstrations wanted per task (>= 2: one is held out for testing); rerunning resumes up to this
 setting: standard     # one of SETTINGS[task]
 setting_params: null  # overrides of the setting's parameters, e.g. {height: 0.06}, or per task {ButtonPress: {x: 0.56}} (retouch-rl show-env lists them)
 out: null             # dataset folder (created; an existing one is resumed)

@@ -65,7 +65,7 @@ def test_setting_params_fix_what_the_cameras_see(collected, tmp_path):
     fixed = first_views(tmp_path / "fixed")
     assert np.array_equal(fixed[0], fixed[1])  # held in place: only the hidden actuation force differs
     with pytest.raises(ValueError, match="unknown setting_params"):
-        collect.main(collect_cfg(tmp_path / "bad", 1, setting_params="{heigth:0.06}"))
+        collect.main(collect_cfg(tmp_path / "bad", 2, setting_params="{heigth:0.06}"))
 
 
 def test_collect_again_with_the_same_target_adds_nothing(collected):
@@ -119,7 +119,7 @@ def test_a_bad_config_fails_in_one_line_before_writing_anything(tmp_path, overri
     from retouch_rl.recipes import collect
 
     key, value = override.split("=", 1)
-    cfg = collect_cfg(tmp_path / "d", value, **{}) if key == "episodes" else collect_cfg(tmp_path / "d", 1, **{key: value})
+    cfg = collect_cfg(tmp_path / "d", value, **{}) if key == "episodes" else collect_cfg(tmp_path / "d", 2, **{key: value})
     with pytest.raises(ValueError) as err:
         collect.main(cfg)
     assert named in str(err.value) and "\n" not in str(err.value)
@@ -132,12 +132,12 @@ def test_out_that_is_a_file_or_a_foreign_folder_is_refused_untouched(tmp_path):
     afile = tmp_path / "afile.txt"
     afile.write_text("x")
     with pytest.raises(ValueError, match="out: .*afile.txt is a file"):
-        collect.main(collect_cfg(afile, 1))
+        collect.main(collect_cfg(afile, 2))
     foreign = tmp_path / "home"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
     with pytest.raises(ValueError, match="out: .*home is a non-empty folder without meta.json"):
-        collect.main(collect_cfg(foreign, 1))
+        collect.main(collect_cfg(foreign, 2))
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"] and afile.read_text() == "x"
 
 
@@ -145,9 +145,9 @@ def test_the_corrected_rerun_after_a_refused_one_collects(tmp_path):
     from retouch_rl.recipes import collect
 
     with pytest.raises(ValueError, match="image_size"):
-        collect.main(collect_cfg(tmp_path / "d", 1, image_size=7))
-    run_collect(tmp_path / "d", 1)
-    assert len(DemoDataset(tmp_path / "d")) == 1
+        collect.main(collect_cfg(tmp_path / "d", 2, image_size=7))
+    run_collect(tmp_path / "d", 2)
+    assert len(DemoDataset(tmp_path / "d")) == 2
 
 
 KILLED = textwrap.dedent(

@@ -109,10 +109,11 @@ def _train(*args: str) -> list[str]:
 
 # (case id, argv with {world} for the fixture folder, text the one line must contain)
 CASES = [
-    ("collect-image-size", ["collect", "task=ButtonPress", "episodes=1", "image_size=7", "out={world}/new_demos"],
+    ("collect-one-episode", ["collect", "task=ButtonPress", "episodes=1", "out={world}/new_demos"], "episodes: expected >= 2"),
+    ("collect-image-size", ["collect", "task=ButtonPress", "episodes=2", "image_size=7", "out={world}/new_demos"],
      "image_size"),
-    ("collect-out-is-a-file", ["collect", "task=ButtonPress", "episodes=1", "out={world}/afile.txt"], "afile.txt"),
-    ("collect-frames-per-batch", ["collect", "task=ButtonPress", "episodes=1", "frames_per_batch=0",
+    ("collect-out-is-a-file", ["collect", "task=ButtonPress", "episodes=2", "out={world}/afile.txt"], "afile.txt"),
+    ("collect-frames-per-batch", ["collect", "task=ButtonPress", "episodes=2", "frames_per_batch=0",
                                   "out={world}/new_demos"], "frames_per_batch"),
     ("train-existing-out-dir", _train("out_dir={world}/run"), "resume=true"),
     ("train-resume-new-steps", _train("out_dir={world}/run", "resume=true", "steps=6"), "steps"),
@@ -154,7 +155,7 @@ CASES = [
     ("layout-malformed-yaml", ["layout-info", "layout={world}/bad.yaml"], "bad.yaml"),
     ("layout-malformed-json", ["layout-info", "layout={world}/bad.json"], "bad.json"),
     ("dataset-edited-meta", ["dataset-info", "dir={world}/edited_meta"], "meta.json"),
-    ("collect-unknown-setting-param", ["collect", "task=ButtonPress", "episodes=1", "setting_params={{heigth:0.06}}",
+    ("collect-unknown-setting-param", ["collect", "task=ButtonPress", "episodes=2", "setting_params={{heigth:0.06}}",
                                        "out={world}/new_demos"], "heigth"),
     ("export-lerobot-existing-out", ["export-lerobot", "dir={world}/demos", "out={world}/demos"], "already exists"),
     ("import-lerobot-missing-src", ["import-lerobot", "src={world}/no_such", "out={world}/new_demos"], "no_such"),

@@ -38,6 +38,7 @@ from retouch_rl.schema import VIEWS, Keys
 from retouch_rl.training.runtime import check_float, check_int, setting_params
 
 STATE_FILE = "collect_state.json"
+MIN_EPISODES_PER_TASK = 2  # one to train on, one held out
 STEP_KEYS = (Keys.TACTILE, Keys.PROPRIO, Keys.ACTION)
 
 
@@ -80,6 +81,9 @@ def check_config(cfg: DictConfig) -> list[str]:
     if out.is_dir() and not (out / fmt.META_FILE).exists() and any(p.name != fmt.EPISODES_DIR for p in out.iterdir()):
         raise ValueError(f"out: {out} is a non-empty folder without {fmt.META_FILE}, not a dataset; choose a new folder or a dataset to resume")
     check_int(cfg, "episodes", 1)
+    if cfg.episodes < MIN_EPISODES_PER_TASK:
+        raise ValueError(f"episodes: expected >= {MIN_EPISODES_PER_TASK} per task, got {cfg.episodes}: the split "
+                         "holds episodes of every task out for testing, and training refuses an empty test split")
     check_int(cfg, "image_size", 16)  # the renderer's minimum (SimConfig)
     check_int(cfg, "frames_per_batch", 1)
     check_int(cfg, "max_attempts_factor", 1)
