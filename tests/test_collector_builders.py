@@ -7,7 +7,7 @@ import time
 import pytest
 import torch
 
-from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, WorkerCrash, make_collector
+from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, WorkerCollector, WorkerCrash, make_collector
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.modules.configuration import PolicyConfig
@@ -110,3 +110,26 @@ def test_collector_config_rejects_bad_values():
         CollectorConfig(kind="single", num_workers=2)
     with pytest.raises(ValueError, match="kind=single"):
         CollectorConfig(kind="multi_sync", num_workers=1)
+
+
+def test_a_crash_found_while_torchrl_cannot_close_the_others_still_names_the_dead_worker():
+    """TorchRL stops the live workers and closes them after 0.1 s; on a loaded machine that close
+    raises "still running" with no worker named: the processes themselves say which one died."""
+    import multiprocessing
+    from types import SimpleNamespace
+
+    ctx = multiprocessing.get_context("fork")
+    procs = [ctx.Process(target=time.sleep, args=(30,)) for _ in range(2)]
+    for p in procs:
+        p.start()
+    try:
+        os.kill(procs[1].pid, signal.SIGKILL)
+        procs[1].join(5)
+        wc = WorkerCollector(lambda: SimpleNamespace(procs=procs), seeds=[7, 8], kind="multi_sync")
+        race = ValueError("Cannot close a process while it is still running. You should first call join() or terminate().")
+        assert "worker 1 (env seed 8) crashed" in str(wc._crash(race))
+        procs[1].close()  # what TorchRL does to the workers it stops: a closed one is skipped
+        assert wc._crash(race) is None  # nothing dead is left to name: the error is not a worker's
+    finally:
+        procs[0].kill()
+        procs[0].join(5)

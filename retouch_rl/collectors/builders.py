@@ -17,6 +17,7 @@ its seed.
 from __future__ import annotations
 
 import re
+import signal
 import socket
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterator
@@ -143,15 +144,32 @@ class WorkerCollector:
         self.seeds, self.kind = seeds, kind
         self.collector = self._guard(build)
 
+    def _dead_workers(self) -> list[int]:
+        """Workers whose process died of something other than the SIGTERM TorchRL sends the others."""
+        dead = []
+        for i, p in enumerate(getattr(self.collector, "procs", None) or []):
+            try:
+                code = p.exitcode
+            except ValueError:  # closed by TorchRL: it was alive when the crash was found
+                continue
+            if code not in (None, 0, -signal.SIGTERM):
+                dead.append(i)
+        return dead
+
     def _crash(self, err: Exception) -> WorkerCrash | None:
-        """The error naming worker and seed, or None when ``err`` did not come from a worker."""
+        """The error naming worker and seed, or None when ``err`` did not come from a worker.
+
+        TorchRL names the dead worker, except when stopping the others outlasts its 0.1 s wait
+        (``Process.close`` then raises "still running"): the processes themselves then tell.
+        """
         m = re.search(r"[Ww]orker[ _]?(\d+)|rank (\d+)", str(err))
+        dead = [] if m is not None or self.kind == "single" else self._dead_workers()
         lost = isinstance(err, (EOFError, BrokenPipeError, ConnectionError))
-        if self.kind == "single" or (m is None and not lost):
+        if self.kind == "single" or (m is None and not lost and not dead):
             return None
-        if m is not None:
-            w = int(m.group(1) or m.group(2))
-            w = w - 1 if m.group(2) else w  # distributed: rank 0 is the trainer
+        if m is not None or dead:
+            w = int(m.group(1) or m.group(2)) if m is not None else dead[0]
+            w = w - 1 if m is not None and m.group(2) else w  # distributed: rank 0 is the trainer
             who = f"worker {w} (env seed {self.seeds[w]})" if 0 <= w < len(self.seeds) else f"worker {w}"
         else:
             who = "one of the workers " + ", ".join(f"{i} (env seed {s})" for i, s in enumerate(self.seeds))
