@@ -17,11 +17,15 @@ from typing import Iterator
 
 
 @contextmanager
-def atomic_path(path: str | Path, prefix: str | None = None) -> Iterator[Path]:
+def atomic_path(path: str | Path, prefix: str | None = None, *, sole_writer: bool = False) -> Iterator[Path]:
     """Yield a temporary path beside ``path`` (same suffix, so writers that pick a format by file
-    extension still work); on a clean exit it replaces ``path``."""
+    extension still work); on a clean exit it replaces ``path``. ``sole_writer``: only this process
+    ever writes ``path`` (a checkpoint, an export), so any temp file of it is a killed write's and is
+    removed first (:func:`remove_stale_temps`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    if sole_writer:
+        remove_stale_temps(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=prefix or f".{path.stem}.", suffix=path.suffix or ".tmp")
     os.close(fd)
     try:

@@ -145,12 +145,15 @@ def test_export_carries_the_sha256_of_its_weights_and_its_config(exported):
     assert len(meta["sha256"]) == 64
 
 
-def test_flipped_weights_that_still_decode_are_refused_naming_the_file(exported, tmp_path):
+def copy_of_export(exported, folder):
     import shutil
 
-    _, path = exported
-    bad = tmp_path / "bad"
-    shutil.copytree(path, bad)
+    shutil.copytree(exported[1], folder)
+    return folder
+
+
+def test_flipped_weights_that_still_decode_are_refused_naming_the_file(exported, tmp_path):
+    bad = copy_of_export(exported, tmp_path / "bad")
     blob = bytearray((bad / "model.safetensors").read_bytes())
     blob[-3] ^= 0x01  # the lowest mantissa bit of the last float: still a finite weight
     (bad / "model.safetensors").write_bytes(bytes(blob))
@@ -159,11 +162,7 @@ def test_flipped_weights_that_still_decode_are_refused_naming_the_file(exported,
 
 
 def test_an_edited_number_in_config_json_is_refused(exported, tmp_path):
-    import shutil
-
-    _, path = exported
-    bad = tmp_path / "bad"
-    shutil.copytree(path, bad)
+    bad = copy_of_export(exported, tmp_path / "bad")
     meta = json.loads((bad / "config.json").read_text())
     meta["config"]["flow_steps"] += 1
     (bad / "config.json").write_text(json.dumps(meta))
@@ -172,11 +171,7 @@ def test_an_edited_number_in_config_json_is_refused(exported, tmp_path):
 
 
 def test_an_export_written_before_checksums_loads_with_a_warning(exported, tmp_path):
-    import shutil
-
-    _, path = exported
-    old = tmp_path / "old"
-    shutil.copytree(path, old)
+    old = copy_of_export(exported, tmp_path / "old")
     meta = json.loads((old / "config.json").read_text())
     meta = {k: v for k, v in meta.items() if k not in ("sha256", "files_sha256")}
     (old / "config.json").write_text(json.dumps(meta))
@@ -185,13 +180,9 @@ def test_an_export_written_before_checksums_loads_with_a_warning(exported, tmp_p
 
 
 def test_weights_of_another_model_are_one_line_naming_the_file_and_keys(exported, tmp_path):
-    import shutil
-
     from safetensors.torch import save_file
 
-    _, path = exported
-    bad = tmp_path / "bad"
-    shutil.copytree(path, bad)
+    bad = copy_of_export(exported, tmp_path / "bad")
     tensors = load_file(str(bad / "model.safetensors"))
     first = sorted(tensors)[0]
     tensors["no_such.weight"] = tensors.pop(first)

@@ -26,7 +26,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from retouch_rl.atomic import atomic_path, remove_stale_temps
+from retouch_rl.atomic import atomic_path
 from retouch_rl.integrity import IntegrityError, load_state_checked, read_safetensors, seal_json, verify_json
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.action_expert import ActionExpert
@@ -305,8 +305,6 @@ class ReTouchPolicy(TensorDictModuleBase):
             "layout_fingerprint": self.layout.fingerprint(),
             "layout_spec": self.layout.to_dict(),  # the hand travels with the weights
         }
-        for name in ("model.safetensors", "config.json"):
-            remove_stale_temps(path / name)  # left by a killed export
         _atomic(path / "model.safetensors", lambda tmp: save_file(tensors, tmp))
         meta = seal_json(meta, {"model.safetensors": path / "model.safetensors"})
         _atomic(path / "config.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2, sort_keys=True)))
@@ -386,5 +384,5 @@ def _read_export_meta(path: Path) -> dict:
 
 
 def _atomic(path: Path, write) -> None:
-    with atomic_path(path) as tmp:
+    with atomic_path(path, sole_writer=True) as tmp:  # a killed export's temp file goes first
         write(str(tmp))

@@ -28,7 +28,7 @@ from safetensors.torch import save_file
 from tensordict.nn import TensorDictModule
 from torch import nn
 
-from retouch_rl.atomic import atomic_path, remove_stale_temps
+from retouch_rl.atomic import atomic_path
 from retouch_rl.integrity import DIGEST_KEY, load_state_checked, read_verified_safetensors, safetensors_digest
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.tactile_descriptors import DESCRIPTOR_DIM, PatchStatistics, patch_statistics
@@ -214,8 +214,7 @@ class TactilePatchEncoder(nn.Module):
         tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
         metadata = self.metadata()
         metadata[DIGEST_KEY] = safetensors_digest(tensors, metadata)
-        remove_stale_temps(path)  # left by a killed save
-        with atomic_path(path) as tmp:
+        with atomic_path(path, sole_writer=True) as tmp:  # a killed save's temp file goes first
             save_file(tensors, tmp, metadata=metadata)
         return path
 

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig
 
-from retouch_rl.training.runtime import check_int
+from retouch_rl.training.runtime import check_choice, check_float, check_int
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -18,11 +18,9 @@ def check_config(cfg: DictConfig) -> None:
             raise ValueError(f"{key}: expected a folder, e.g. dir=data/xht_sim out=data/xht_sim_lerobot")
     if Path(str(cfg.out)).exists():
         raise ValueError(f"out: {cfg.out} already exists; export into a new folder")
-    if not isinstance(cfg.video, bool):
-        raise ValueError(f"video: expected true or false, got {cfg.video!r}")
+    check_choice(cfg, "video", (True, False))
     check_int(cfg, "chunks_size", 1)
-    if not isinstance(cfg.data_files_size_in_mb, (int, float)) or cfg.data_files_size_in_mb <= 0:
-        raise ValueError(f"data_files_size_in_mb: expected a number > 0, got {cfg.data_files_size_in_mb!r}")
+    check_float(cfg, "data_files_size_in_mb", 0.0, low_open=True)
 
 
 def main(cfg: DictConfig) -> None:

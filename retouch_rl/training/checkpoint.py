@@ -18,7 +18,7 @@ A checkpoint is one ``torch.save`` file of plain containers and tensors, so it l
 
 Writes go to a temp file in the same folder (``.last.<random>.pt``), are fsynced, then
 ``os.replace``d over the target, so a kill mid-write leaves the previous checkpoint intact; the
-temp file a kill leaves is removed by the next save of that name (:func:`remove_stale_temps`).
+temp file a kill leaves is removed by the next save of that name (``atomic_path(sole_writer=True)``).
 """
 from __future__ import annotations
 
@@ -31,7 +31,7 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from retouch_rl.atomic import atomic_path, remove_stale_temps
+from retouch_rl.atomic import atomic_path
 from retouch_rl.integrity import DIGEST_KEY, tree_digest
 
 CHECKPOINT_VERSION = 2  # 2: with the sha256 content digest
@@ -83,10 +83,9 @@ def save_checkpoint(path: str | Path, payload: Mapping[str, Any]) -> Path:
     """Write ``payload`` with the format version and its content digest atomically to ``path``
     (a ``version``/``sha256`` in ``payload``, e.g. from a loaded checkpoint, is replaced)."""
     path = Path(path)
-    remove_stale_temps(path)  # only this process writes this name: any temp of it is a dead save's
     body = {**{k: v for k, v in payload.items() if k not in ("version", DIGEST_KEY)}, "version": CHECKPOINT_VERSION}
     body[DIGEST_KEY] = tree_digest(body)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, sole_writer=True) as tmp:
         torch.save(body, tmp)
     return path
 

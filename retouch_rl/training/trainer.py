@@ -39,7 +39,6 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from torch import nn
 
-from retouch_rl.atomic import remove_stale_temps
 from retouch_rl.integrity import load_state_checked
 from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import (
@@ -344,9 +343,6 @@ class Trainer:
         cfg, window, last = self.cfg, [], {}
         if self.step == 0:
             self._clock = time.perf_counter()
-        if self.ctx.is_main:
-            for name in ("last.pt", "best.pt", "final.pt"):  # temp files of a save a kill interrupted
-                remove_stale_temps(self.ckpt_dir / name)
         bar = progress(cfg.total_steps, self.step, desc="train", enabled=cfg.progress and self.ctx.is_main)
         try:
             while self.step < cfg.total_steps:
