@@ -11,23 +11,25 @@ second arrived), so a worker running one batch ahead does not inflate it. Also p
 from __future__ import annotations
 
 import argparse
-import functools
 import time
 
 import torch
 
 from retouch_rl.data.format import step_fields
-from retouch_rl.recipes.collect import make_collector, round_seed
+from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, make_collector
+from retouch_rl.recipes.collect import round_seed
 from retouch_rl.schema import VIEWS
 
 
 def rate(task: str, workers: int, frames: int, image_size: int, per_worker_batch: int) -> tuple[float, float]:
-    from retouch_rl.envs import make_env
+    from retouch_rl.envs import expert_policy
 
-    fns = [functools.partial(make_env, task, "standard", render=True, image_size=image_size, seed=round_seed(0, 0, "standard", 0, w), expert_labels=True)
-           for w in range(workers)]
+    cfg = CollectorConfig(kind="single" if workers == 1 else "multi_sync", num_workers=workers,
+                          frames_per_batch=per_worker_batch * workers,
+                          worker_seeds=tuple(round_seed(0, 0, "standard", 0, w) for w in range(workers)))
     t0 = time.perf_counter()
-    collector = make_collector(fns, per_worker_batch)
+    collector = make_collector(cfg, EnvConfig(task=task, render=True, image_size=image_size, expert_labels=True),
+                               expert_policy())
     arrivals, sizes = [], []
     for batch in collector:  # arrival time of every batch; the first includes start-up
         arrivals.append(time.perf_counter())

@@ -3,4 +3,4 @@ dir: null              # dataset folder
 out: null              # output folder (null: <dir>_plots next to the dataset)
 episodes_per_task: 3   # episodes drawn per task (seeded)
 threshold: 1.0         # contact onset: first frame where any taxel's force norm exceeds this (SPEC 8)
-seed: 0
+seed: 0                # which episodes are drawn

@@ -5,6 +5,6 @@ dataset: null         # a DemoDataset folder; its held-out split is used
 offsets: [4, 8, 12]   # a subset of the refinement offsets
 stride: 16            # chunk starts every `stride` steps of each held-out episode
 max_chunks: null      # cap on the number of chunks (null: all)
-batch_size: 16
+batch_size: 16        # chunks per forward pass (memory, not the result)
 seed: 0               # the chunks' flow-matching noise
 out_dir: null         # null: Hydra's run folder

@@ -7,8 +7,11 @@ defaults:
 policy: retouch       # retouch (a checkpoint under the multi-rate schedule) | expert (the scripted experts)
 checkpoint: null      # deployable export folder, training checkpoint, or train run folder
 tasks: all            # all, one task, or a list [ButtonPress,BottleGrasp]
+task_modules: null    # tasks of your own to import first: a list of .py files or module names, e.g. [examples/tutorial_task.py]
 settings: standard    # one setting or a list [standard,pull]; each task runs the settings it has (pull: BottleGrasp only)
-rollouts: 20          # per task and setting; rollout i is seeded seed + i
+rollouts: 20          # per task and setting; with collector=single rollout i is seeded seed + i
+collector: single     # single (env.rollout here, rollout i from seed + i) | multi_sync | multi_async | distributed | ray: the rollouts run on `workers` envs through that TorchRL collector; worker w's env is seeded seed + w once and plays its episodes back to back, worker-major (docs/execution.md)
+workers: auto         # envs of the collector (auto: 1 for single, 2 for the others; multi_sync/multi_async need >= 2)
 schedule: blocking    # blocking | nonblocking | no_intra_chunk | fixed_latents
 offsets: [4, 8, 12]   # refinement offsets within the 16-step chunk
 latency:              # sim-time inference latency
@@ -17,7 +20,7 @@ latency:              # sim-time inference latency
   full_ms: 52.25
   refine_ms: 19.54
 setting_params: null  # overrides of the settings' parameters, e.g. {height: 0.06}, or per task {ButtonPress: {x: 0.56}}
-seed: 0
+seed: 0               # rollout i is seeded seed + i (other collectors: worker w seed + w)
 image_size: 96        # rendered view size
 videos: 2             # mp4s per task and setting (the first rollouts); 0: none
 max_steps: null       # null: the task's timeout (60 s, 120 s for CabinetRetrieval/LiquidTransfer)

@@ -10,5 +10,5 @@ setting_params: null  # as in evaluate: for every task, or per task {ButtonPress
 image_size: 64        # rendered view size: the runs' own
 max_steps: 1500       # cap per rollout (30 s of sim time); null: the task's timeout
 workers: 2            # evaluation processes (one torch thread each)
-seed: 0
+seed: 0               # rollout i is seeded seed + i
 out_dir: null         # null: Hydra's run folder

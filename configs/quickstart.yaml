@@ -16,14 +16,14 @@ augment: false        # SPEC 6 augmentation; off for this short run: a random cr
                       # front view moves the button by about its own radius, and 1.4k steps cannot average that out
 tpe_steps: 150        # stage-1 updates
 train_steps: 2400     # stage-2 updates (about 5 min on 2 cores; docs/learning.md has the curve)
-batch_size: 8
-freeze_tpe_steps: 50
+batch_size: 8         # windows per update in both training stages
+freeze_tpe_steps: 50  # stage-2 updates with the pretrained TPE frozen first
 ema: true            # train keeps an EMA of the weights and exports it (ema.enabled): 0.35 -> 0.75 on seed 1
 rollouts: 20          # per schedule; rollout i is seeded seed + i
 max_steps: 1500       # cap per rollout: 30 s of sim time, half the task's 60 s timeout (the expert needs about 2 s)
 latency: paper        # fixed sim-time latency preset (paper | zero)
 videos: 1             # mp4s per schedule
 num_threads: 2        # torch threads for the training stages (each evaluation process uses 1)
-progress: true
-seed: 0
+progress: true        # progress bars
+seed: 0               # every stage's seed (collect, training, rollouts)
 out_dir: null         # null: Hydra's run folder

@@ -7,5 +7,5 @@ seeds: 20             # episodes 0..seeds-1 per expert and per swept value
 workers: auto         # processes (auto: min(2, cpu count)); 1 runs in this process
 vision: true          # run the vision probe (renders two episodes that differ only in hidden properties)
 image_size: 96        # the probe's view size, pixels
-progress: true
+progress: true        # a progress bar
 out_dir: null         # null: Hydra's run folder

@@ -9,18 +9,20 @@ defaults:
   - logger: wandb     # wandb offline + CSV; logger=csv for CSV only
   - _self_
 
-seed: 0
+seed: 0               # weights, window draws, augmentation and flow-matching noise
 device: auto          # auto | cpu | cuda
 num_threads: null     # torch intra-op threads (null: torch's default); 1 is fastest on a busy CPU
 precision: auto       # auto: bf16 autocast where the device has it, float32 on CPU | bf16 | fp32
 steps: 2000           # optimizer steps (paper: 80k)
 batch_size: 8         # per rank (paper: 8 global)
 tasks: null           # null: every task in the data; or a list, e.g. [BottleGrasp, SpongeWipe]
+                      # (the task ids and the policy's task embedding follow the dataset's task list)
+task_modules: null    # tasks of your own to import: a list of .py files or module names, e.g. [examples/tutorial_task.py]
 tpe_init: null        # stage-1 encoder (pretrain_tpe's encoder.safetensors); null: TPE from scratch
 freeze_tpe_steps: 500 # TPE copies held at lr 0 for these first steps (paper: 5000)
 state_noise: 0.0      # std of Gaussian noise on the experts' normalized state input in training (0: off), against
                       # the shortcut from the arm's position to its goal (at 0.5 it did not help: docs/learning.md)
-ema:
+ema:                  # an exponential moving average of the weights, exported instead of them when enabled
   enabled: false
   decay: 0.999
 log_every: 10         # >= 1
@@ -32,7 +34,7 @@ snapshot_every: 0     # keep the deployable policy every N steps and at the end 
 best_metric: eval/fae_mse  # held-out FAE action MSE: its lowest evaluation is kept as checkpoints/best.pt; null: none
 find_unused_parameters: false  # DDP: set true only for a variant with parameters unused by the loss
 check_ranks_every: 0  # DDP: every N steps assert all ranks hold identical weights (0: off)
-progress: true
+progress: true        # a progress bar
 resume: false         # true: continue the run in out_dir from checkpoints/last.pt, step for step. Refused (naming
                       # each field) unless the config equals the checkpoint's, except resume, extend, out_dir,
                       # data.dir (the data is checked by its split id), progress, logger, ckpt_every,

@@ -9,7 +9,10 @@ Overrides are checked with Hydra's compose API before the run, so an unknown rec
 override is one line on stderr and exit status 2, and so is a ``ValueError`` raised by the recipe
 (the project's convention for bad input). The run itself goes through ``hydra.main``, so
 ``-m``/``--multirun`` sweeps and Hydra's flags (``--cfg job``, ...) work; run folders go under
-``runs/`` in the working directory.
+``runs/`` in the working directory, and under ``torchrun`` only rank 0 creates one (the recipes
+share rank 0's folder with the other ranks). ``retouch-rl <recipe> --help`` is the recipe's own
+help (``cli_help``). A recipe's ``main(cfg)`` returns the folder or file it wrote, which is printed
+last.
 """
 from __future__ import annotations
 
@@ -20,6 +23,8 @@ import os
 import sys
 from importlib import resources
 from typing import Sequence
+
+from retouch_rl.cli_help import recipe_groups, recipe_help
 
 CONFIG_MODULE = "retouch_rl.configs"
 RECIPE_PACKAGE = "retouch_rl.recipes"
@@ -54,6 +59,7 @@ def usage(recipes: dict[str, str]) -> str:
         "usage: retouch-rl <recipe> [hydra overrides...]   (e.g. retouch-rl layout-info layout=<file>)",
         "       retouch-rl <recipe> -m key=a,b             (Hydra multirun sweep)",
         "       retouch-rl <recipe> --cfg job              (print the composed config)",
+        "       retouch-rl <recipe> --help                 (the recipe's options, with their comments)",
         "",
         "recipes:",
     ]
@@ -99,14 +105,42 @@ def _candidates(overrides: list[str], multirun: bool = True) -> list[tuple[str, 
     return out
 
 
+def _check_groups(config_name: str, overrides: list[str]) -> None:
+    """A config group the recipe does not use (``collect model=tiny``) is named, with the ones it does;
+    Hydra's own message ("Could not override 'model'. No match in the defaults list") does not say which."""
+    used = recipe_groups(CONFIG_MODULE, config_name)
+    package = resources.files(CONFIG_MODULE)
+    for text in overrides:
+        key = text.split("=", 1)[0].lstrip("+~")
+        if "=" in text and "." not in key and "/" not in key and key not in used and (package / key).is_dir():
+            groups = ", ".join(used) or "none"
+            raise UsageError(f"bad override {text!r}: {config_name.replace('_', '-')} has no config group {key!r} "
+                             f"(its groups: {groups}; see retouch-rl {config_name.replace('_', '-')} --help)")
+
+
 def validate(config_name: str, overrides: list[str], multirun: bool = False) -> None:
-    """Compose the config with each override (and each sweep value) in turn; name the first bad one."""
+    """Compose the config with the overrides (each sweep value in turn); name the first bad one.
+
+    One composition checks a good command line; only a failing one is retried override by
+    override, to name the culprit (each composition costs about 0.3 s).
+    """
     from hydra import compose, initialize_config_module
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
+    errors = (HydraException, OmegaConfBaseException, ValueError)
+    _check_groups(config_name, overrides)
     candidates = _candidates(overrides, multirun)
+    first = [concrete[0] for _, concrete in candidates]
+    variants = [first] + [first[:i] + [value] + first[i + 1:]
+                          for i, (_, concrete) in enumerate(candidates) for value in concrete[1:]]
     with initialize_config_module(CONFIG_MODULE, version_base="1.3"):
+        try:
+            for chosen in variants:
+                compose(config_name=config_name, overrides=chosen, return_hydra_config=True)
+            return
+        except errors:
+            pass
         try:
             compose(config_name=config_name)
         except (HydraException, OmegaConfBaseException) as err:
@@ -116,9 +150,11 @@ def validate(config_name: str, overrides: list[str], multirun: bool = False) -> 
             for value in concrete:
                 try:
                     compose(config_name=config_name, overrides=accepted + [value], return_hydra_config=True)
-                except (HydraException, OmegaConfBaseException, ValueError) as err:
+                except errors as err:
                     raise UsageError(f"bad override {text!r}: {_first_line(err)}") from None
             accepted.append(concrete[0])
+        # each override alone composes, yet all together do not: name the whole line
+        raise UsageError(f"bad overrides {' '.join(overrides)!r}: they compose one by one but not together")
 
 
 def _first_line(err: Exception) -> str:
@@ -127,8 +163,16 @@ def _first_line(err: Exception) -> str:
 
 
 def _run_dir_overrides(recipe: str, overrides: list[str]) -> list[str]:
-    """Put Hydra's run and sweep folders under ``runs/`` unless the user chose them."""
-    stamp = "${now:%Y-%m-%d}/${now:%H-%M-%S}"
+    """Put Hydra's run and sweep folders under ``runs/`` unless the user chose them.
+
+    The stamp has microseconds: two runs started within one second (a script, a loop) get two
+    folders. A torchrun rank other than 0 gets no folder of its own: Hydra runs it in ``.`` with
+    no ``.hydra/`` and logs to stdout only, and the recipe takes rank 0's folder
+    (``runtime.resolve_run_dir``).
+    """
+    if int(os.environ.get("RANK", "0")) > 0:
+        return ["hydra.run.dir=.", "hydra.output_subdir=null", "hydra/job_logging=stdout"]
+    stamp = "${now:%Y-%m-%d}/${now:%H-%M-%S-%f}"
     extra = []
     if not any(o.startswith("hydra.run.dir=") for o in overrides):
         extra.append(f"hydra.run.dir={RUNS_DIR}/{recipe}/{stamp}")
@@ -148,11 +192,15 @@ def _one_line_value_errors(recipe_main, name: str):
     @functools.wraps(recipe_main)  # Hydra reads the recipe's module through __wrapped__
     def run(cfg):
         try:
-            return recipe_main(cfg)
+            wrote = recipe_main(cfg)
+            if wrote is not None and int(os.environ.get("RANK", "0")) == 0:
+                print(f"retouch-rl {name}: wrote {wrote}")
+            return wrote
         except (ValueError, FileNotFoundError, FileExistsError) as err:
             if os.environ.get("HYDRA_FULL_ERROR") == "1":
                 raise
-            print(f"retouch-rl {name}: {' '.join(str(err).split())}", file=sys.stderr)
+            if int(os.environ.get("RANK", "0")) == 0:  # the other torchrun ranks meet the same input
+                print(f"retouch-rl {name}: {' '.join(str(err).split())}", file=sys.stderr)
             raise SystemExit(EXIT_USAGE) from None
 
     return run
@@ -167,7 +215,10 @@ def run_recipe(name: str, args: Sequence[str]) -> None:
     if module_name.replace("_", "-") not in recipes:
         raise UsageError(f"unknown recipe {name!r}; available: {', '.join(recipes) or '(none)'}")
     flags, overrides = _split_args(args)
-    if not {"--help", "-h", "--hydra-help", "--info", "-i"} & set(flags):
+    if {"--help", "-h"} & set(flags):
+        print(recipe_help(CONFIG_MODULE, RECIPE_PACKAGE, module_name))
+        return
+    if not {"--hydra-help", "--info", "-i"} & set(flags):
         validate(module_name, overrides, multirun=bool({"-m", "--multirun"} & set(flags)))
     recipe = importlib.import_module(f"{RECIPE_PACKAGE}.{module_name}")
     if not callable(getattr(recipe, "main", None)):

@@ -131,3 +131,50 @@ def test_a_recipe_value_error_is_one_line_with_exit_2(capsys):
     assert main(["layout-info", "layout=missing_hand.yaml"]) == 2
     line = one_line_error(capsys)
     assert "layout-info" in line and "missing_hand.yaml" in line and "does not exist" in line
+
+
+@pytest.mark.parametrize("recipe", recipe_files())
+def test_each_recipe_has_its_own_help_with_its_options_and_their_comments(capsys, recipe):
+    assert main([recipe.replace("_", "-"), "--help"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith(f"usage: retouch-rl {recipe.replace('_', '-')} ")
+    assert discover_recipes()[recipe.replace("_", "-")] in text  # the docstring
+    config = (resources.files("retouch_rl.configs") / f"{recipe}.yaml").read_text()
+    options = [line for line in config.splitlines() if line[:1].isalpha() and not line.startswith("defaults:")]
+    assert all(line in text for line in options) and (options or "config groups (" in text)
+    assert [line for line in options if "#" not in line] == []  # every option has its comment
+    assert not list(Path(".").iterdir())  # help runs nothing and writes nothing
+
+
+def test_help_lists_only_the_config_groups_the_recipe_uses(capsys):
+    assert main(["collect", "--help"]) == 0
+    collect = capsys.readouterr().out
+    assert "  sensor:\n    default" in collect and "    ideal" in collect
+    assert "  model:" not in collect and "  optim:" not in collect
+    assert main(["train", "--help"]) == 0
+    train = capsys.readouterr().out
+    groups = [line.strip(" :") for line in train.split("config groups")[1].splitlines() if line.startswith("  ") and not line.startswith("    ")]
+    assert groups == ["model", "variant", "data", "optim", "logger"]
+    assert "    small " in train.split("  model:")[1].split("  variant:")[0]  # the default option first
+    assert main(["layout-info", "--help"]) == 0
+    assert "config groups: none" in capsys.readouterr().out
+
+
+def test_a_config_group_the_recipe_does_not_use_is_named_with_the_ones_it_does(capsys):
+    assert main(["collect", "model=tiny"]) == 2
+    line = one_line_error(capsys)
+    assert "'model=tiny'" in line and "no config group 'model'" in line and "its groups: sensor" in line
+
+
+def test_two_runs_in_one_second_get_two_run_folders(in_tmp):
+    assert main(["layout-info"]) == 0 and main(["layout-info"]) == 0
+    assert len(list((in_tmp / "runs" / "layout_info").glob("*/*/.hydra"))) == 2
+
+
+def test_a_recipe_prints_the_folder_it_wrote_last(capsys, in_tmp):
+    from retouch_rl.data.synthetic import write_synthetic_dataset
+
+    write_synthetic_dataset(in_tmp / "demos", num_episodes=4, min_length=10, max_length=12, image_size=16)
+    assert main(["dataset-plot", "dir=demos", "out=plots", "episodes_per_task=1"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert out[-1] == "retouch-rl dataset-plot: wrote plots" and list((in_tmp / "plots").glob("*_tactile.png"))

@@ -133,3 +133,64 @@ def test_a_crash_found_while_torchrl_cannot_close_the_others_still_names_the_dea
     finally:
         procs[0].kill()
         procs[0].join(5)
+
+
+@pytest.mark.parametrize("kind", ["distributed", "ray"])
+def test_distributed_and_ray_refuse_the_endless_default_instead_of_yielding_no_batch(kind):
+    """TorchRL's distributed and Ray collectors loop while collected < total_frames: -1 gave 0 batches."""
+    if kind == "ray":
+        pytest.importorskip("ray")
+    with pytest.raises(ValueError, match=rf"collector.total_frames: kind={kind} needs a finite total_frames") as err:
+        CollectorConfig(kind=kind, num_workers=2, frames_per_batch=40)
+    assert "\n" not in str(err.value)
+    assert CollectorConfig(kind=kind, num_workers=2, frames_per_batch=40, total_frames=80).total_frames == 80
+
+
+UNGUARDED = """
+from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, make_collector
+from retouch_rl.envs import expert_policy
+
+c = make_collector(CollectorConfig(kind="multi_sync", num_workers=2, frames_per_batch=20),
+                   EnvConfig(task="ButtonPress", render=False, expert_labels=True), expert_policy())
+"""
+
+
+def test_a_script_without_a_main_guard_fails_at_once_naming_the_guard(tmp_path):
+    """Spawned workers re-import the main script: unguarded, each one failed in its bootstrap and the
+    parent waited about 170 s. Now the parent refuses before any worker starts."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "my_collect.py"
+    script.write_text(UNGUARDED)
+    start = time.monotonic()
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=60)
+    assert time.monotonic() - start < 60
+    assert run.returncode == 1
+    last = run.stderr.strip().splitlines()[-1]
+    assert last.startswith("ValueError: make_collector: ") and f"{script}:5 starts multi_sync" in last
+    assert 'if __name__ == "__main__":' in last
+
+
+def test_the_guard_check_reads_where_the_main_module_starts_the_workers():
+    from retouch_rl.collectors.builders import line_is_guarded
+
+    src = 'import x\nrun()\nif __name__ == "__main__":\n    try:\n        run()\n    finally:\n        pass\n'
+    assert not line_is_guarded(src, 2) and line_is_guarded(src, 5)
+    assert line_is_guarded("if '__main__' == __name__:\n    run()\n", 2)
+    assert not line_is_guarded("if __name__ != '__main__':\n    run()\n", 2)
+    assert not line_is_guarded("if __name__ == '__main__':\n    pass\nelse:\n    run()\n", 4)
+
+
+def test_every_step_names_its_worker_so_async_batches_split_by_worker():
+    """multi_async yields one worker's batch at a time, with no row to tell which: the worker entry does."""
+    from retouch_rl.collectors.builders import segments
+    from retouch_rl.envs import expert_policy
+
+    c = make_collector(CollectorConfig(kind="multi_async", num_workers=2, frames_per_batch=10, total_frames=60),
+                       EnvConfig(task="ButtonPress", render=False, expert_labels=True), expert_policy())
+    try:
+        seen = {w for batch in c for w, _, _ in segments(batch)}
+    finally:
+        c.shutdown()
+    assert seen == {0, 1}

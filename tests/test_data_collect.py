@@ -18,7 +18,7 @@ TASK = "ButtonPress"  # the quickest expert
 
 
 def collect_cfg(out, episodes, **kw):
-    over = [f"task={TASK}", f"episodes={episodes}", f"out={out}", "image_size=32", "num_workers=1", "frames_per_batch=64", "progress=false"]
+    over = [f"task={TASK}", f"episodes={episodes}", f"out={out}", "image_size=32", "workers=1", "frames_per_batch=64", "progress=false"]
     over += [f"{k}={v}" for k, v in kw.items()]
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         return compose("collect", overrides=over)
@@ -32,8 +32,19 @@ def run_collect(out, episodes, **kw):
 
 @pytest.fixture(scope="module")
 def collected(tmp_path_factory):
-    out = tmp_path_factory.mktemp("col") / "d"
-    run_collect(out, 2)
+    """Two episodes through the console script's path, without ``out``: the dataset is ``demos/``
+    in the run folder, and nothing lands in the current directory."""
+    from retouch_rl.cli import main
+
+    folder, cwd = tmp_path_factory.mktemp("col"), os.getcwd()
+    os.chdir(folder)
+    try:
+        assert main(["collect", f"task={TASK}", "episodes=2", "image_size=32", "workers=1", "frames_per_batch=64",
+                     "progress=false"]) == 0
+    finally:
+        os.chdir(cwd)
+    assert [p.name for p in folder.iterdir()] == ["runs"]
+    (out,) = folder.glob("runs/collect/*/*/demos")
     return out
 
 
@@ -110,7 +121,8 @@ def test_next_round_is_past_every_round_a_stored_seed_belongs_to():
 @pytest.mark.parametrize(
     "override, named",
     [("image_size=7", "image_size"), ("frames_per_batch=0", "frames_per_batch"), ("episodes=0", "episodes"),
-     ("episodes=two", "episodes"), ("num_workers=0", "num_workers"), ("max_attempts_factor=0", "max_attempts_factor"),
+     ("episodes=two", "episodes"), ("workers=0", "workers"), ("collector=threads", "collector"),
+     ("max_attempts_factor=0", "max_attempts_factor"),
      ("test_fraction=1.0", "test_fraction"), ("seed=-1", "seed"), ("task=NoSuchTask", "task"),
      ("setting=bogus", "setting"), ("setting_params={heigth:0.06}", "unknown setting_params"),
      ("sensor.noise_rel=-1", "noise_rel"), ("progress=maybe", "progress")],
@@ -155,7 +167,7 @@ KILLED = textwrap.dedent(
     import sys
     sys.path.insert(0, {tests!r})
     from test_data_collect import run_collect
-    run_collect(sys.argv[1], 4, num_workers=2, frames_per_batch=40)
+    run_collect(sys.argv[1], 4, workers=2, frames_per_batch=40)
     """
 )
 
@@ -218,10 +230,63 @@ def test_kill_mid_collection_leaves_no_worker_and_the_rerun_loses_or_duplicates_
     assert json.loads((out / "collect_state.json").read_text())[f"{TASK}/standard"]["runs"] == 2
 
 
+def stored_seeds_match_their_workers(root):
+    from retouch_rl.data.dataset import read_episode_json
+    from retouch_rl.envs.task import task_id
+    from retouch_rl.recipes.collect import round_seed
+
+    DemoDataset(root).verify()
+    stored = [read_episode_json(p) for p in sorted((root / "episodes").glob("ep_*"))]
+    assert {e["extra"]["worker"] for e in stored} <= {0, 1}
+    return all(e["seed"] == round_seed(0, task_id(TASK), "standard", 0, e["extra"]["worker"]) for e in stored)
+
+
 def test_two_workers_collect_through_multisync(tmp_path):
     from retouch_rl.recipes import collect
 
-    collect.main(collect_cfg(tmp_path / "d", 2, num_workers=2, frames_per_batch=40))
+    collect.main(collect_cfg(tmp_path / "d", 2, collector="multi_sync", workers=2, frames_per_batch=40))
     ds = DemoDataset(tmp_path / "d")
-    ds.verify()
     assert len(ds) == 2 and all(e.success for e in ds.episodes)
+    assert stored_seeds_match_their_workers(tmp_path / "d")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["multi_async", "distributed"])
+def test_other_collectors_collect_with_each_episode_seeded_by_its_own_worker(tmp_path, kind):
+    """multi_async yields one worker's batch at a time, distributed rows with its own trajectory ids:
+    the worker entry on every step still names the worker, so the stored seed is that worker's."""
+    from retouch_rl.recipes import collect
+
+    import numpy as np
+
+    from retouch_rl.envs import make_env
+
+    collect.main(collect_cfg(tmp_path / "d", 3, collector=kind, workers=2, frames_per_batch=40))
+    ds = DemoDataset(tmp_path / "d")
+    assert len(ds) == 3 and stored_seeds_match_their_workers(tmp_path / "d")
+    firsts = {}  # each worker's first episode starts from a reset of the env seeded with its recorded seed
+    for i, e in enumerate(ds.episodes):
+        firsts.setdefault(e.seed, i)
+    assert len(firsts) == 2
+    for seed, i in firsts.items():
+        env = make_env(TASK, render=True, image_size=32, seed=seed, expert_labels=True)
+        np.testing.assert_array_equal(np.asarray(ds.arrays(i)["images/front"][0]), env.reset()["images", "front"].numpy())
+        env.close()
+
+
+def test_collector_and_workers_default_to_what_num_workers_auto_did():
+    """collector=auto workers=auto is the run num_workers=auto made: one in-process Collector on one
+    core, else 2 workers of a MultiSyncCollector."""
+    from omegaconf import OmegaConf
+
+    from retouch_rl.recipes.collect import collector_choice
+
+    cfg = collect_cfg("unused", 2)
+    cfg.workers = "auto"
+    assert collector_choice(cfg) == (("single", 1) if (os.cpu_count() or 1) < 2 else ("multi_sync", 2))
+    pick = lambda **kw: collector_choice(OmegaConf.create(kw))  # noqa: E731
+    assert pick(collector="auto", workers=1) == ("single", 1)
+    assert pick(collector="auto", workers=3) == ("multi_sync", 3)
+    assert pick(collector="ray", workers="auto") == ("ray", 2)
+    with pytest.raises(ValueError, match="workers: collector=single runs 1 worker"):
+        pick(collector="single", workers=2)

@@ -6,11 +6,13 @@ import socket
 
 import torch
 import torch.multiprocessing as mp
+from omegaconf import OmegaConf
 from torch import nn
 
 from retouch_rl.training.distributed import init_distributed, shutdown
 from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
+from retouch_rl.training.runtime import resolve_run_dir
 from retouch_rl.training.trainer import LoopConfig, Trainer
 
 OPTIM = {"lr": 1e-2, "lr_final": 1e-3, "warmup_steps": 1, "weight_decay": 0.01, "betas": [0.9, 0.999], "eps": 1e-8}
@@ -59,7 +61,8 @@ def run(rank: int, world: int, port: int, out: str, loop_steps: int = STEPS, res
     if resume:
         trainer.resume()
     trainer.run()
-    torch.save({"weights": model.state_dict(), "rows": torch.cat(seen)}, os.path.join(out, f"rank{rank}.pt"))
+    run_dir = str(resolve_run_dir(OmegaConf.create({"out_dir": f"dir_of_rank{rank}"}), "ddp", ctx))
+    torch.save({"weights": model.state_dict(), "rows": torch.cat(seen), "run_dir": run_dir}, os.path.join(out, f"rank{rank}.pt"))
     shutdown(ctx)
 
 
@@ -83,6 +86,7 @@ def test_two_cpu_ranks_end_with_identical_weights(tmp_path):
     r0, r1 = (torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1))
     for k in r0["weights"]:
         assert torch.equal(r0["weights"][k], r1["weights"][k]), k
+    assert r0["run_dir"] == r1["run_dir"] == "dir_of_rank0"  # every rank writes where rank 0 does
     # disjoint shards that together cover every sampled window
     assert set(r0["rows"].tolist()).isdisjoint(r1["rows"].tolist())
     assert len(set(r0["rows"].tolist()) | set(r1["rows"].tolist())) == 2 * PER_RANK
@@ -119,7 +123,8 @@ def test_two_rank_resume_matches_uninterrupted_run(tmp_path):
 
 
 def test_torchrun_two_cpu_ranks_train_recipe(tmp_path):
-    """`torchrun --nproc_per_node=2 --no-python retouch-rl train ...` with gloo on loopback."""
+    """`torchrun --nproc_per_node=2 --no-python retouch-rl train ...` with gloo on loopback; no
+    out_dir, so both ranks must agree on rank 0's run folder, and rank 1 creates none."""
     import subprocess
     import sys
     from pathlib import Path
@@ -130,14 +135,20 @@ def test_torchrun_two_cpu_ranks_train_recipe(tmp_path):
     cli = Path(sys.executable).parent / "retouch-rl"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2", "--no-python",
            str(cli), "train", "model=tiny", "optim=tiny", "logger=csv", f"data.dir={tmp_path / 'demos'}",
-           f"out_dir={tmp_path / 'run'}", "device=cpu", "num_threads=1", "steps=3", "batch_size=2", "log_every=1", "ckpt_every=3",
+           "device=cpu", "num_threads=1", "steps=3", "batch_size=2", "log_every=1", "ckpt_every=3",
            "check_ranks_every=1", "eval_batches=1", "progress=false"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    ckpt = torch.load(tmp_path / "run" / "checkpoints" / "final.pt", weights_only=True)
+    runs = [p for p in (tmp_path / "runs" / "train").glob("*/*") if p.is_dir()]
+    assert len(runs) == 1, runs  # rank 1 made no folder of its own
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["demos", "runs"]  # and nothing in the cwd
+    run = runs[0]
+    assert (run / ".hydra" / "config.yaml").is_file() and (run / "config.yaml").is_file()
+    assert f"retouch-rl train: wrote {run}" in proc.stdout and proc.stdout.count("wrote") == 1
+    ckpt = torch.load(run / "checkpoints" / "final.pt", weights_only=True)
     spread = ckpt["history"]["ddp/weights_spread"]
     assert spread[:, 0].tolist() == [1.0, 2.0, 3.0] and spread[:, 1].abs().max() == 0.0
-    written = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    written = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert written == ["best.pt", "final.pt", "last.pt"]  # rank 0's: best by eval/fae_mse
     assert ckpt["history"]["time/samples_per_s"].shape == (3, 2)  # rank 0 logged each step once

@@ -222,7 +222,8 @@ def test_quickstart_cli_runs_every_stage_at_tiny_size_into_its_own_run_folder_an
                              timeout=240)
         assert run.returncode == 0, run.stderr[-2000:]
         assert "mean score, blocking, 2 rollouts, seed 0:" in run.stdout
-        printed += [Path(line.split(": ", 1)[1]) for line in run.stdout.splitlines() if line.startswith("run folder: ")]
+        printed += [Path(line.removeprefix("retouch-rl quickstart: wrote ")) for line in run.stdout.splitlines()
+                    if line.startswith("retouch-rl quickstart: wrote ")]
     assert [p.name for p in tmp_path.iterdir()] == ["runs"]  # nothing in the current directory
     runs = sorted(p.parent for p in tmp_path.glob("runs/quickstart/*/*/quickstart_scores.md"))
     assert len(runs) == 2 and sorted(printed) == runs

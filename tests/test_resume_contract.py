@@ -276,10 +276,11 @@ def test_a_sigkill_during_a_save_loses_nothing_and_the_rerun_cleans_up(data_dir,
 
     policy = load_policy(run)  # never the temp file, though it is the newest
     assert policy.cfg.name == "tiny"
-    plan = EvalPlan(plan={"standard": ["ButtonPress"]}, rollouts=1, image_size=32, videos=0, max_steps=3,
+    task = policy.cfg.task_names[0]  # a task of its synthetic training data
+    plan = EvalPlan(plan={"standard": [task]}, rollouts=1, image_size=32, videos=0, max_steps=3,
                     out_dir=tmp_path / "eval")
     table = evaluate(lambda: MultiRatePolicy(policy, "blocking"), plan, label="killed")
-    assert len(table.scores["standard"]["ButtonPress"]) == 1
+    assert len(table.scores["standard"][task]) == 1
 
     train.main(config(data_dir, run, "resume=true", "steps=40", "ckpt_every=1"))
     assert load_checkpoint(run / "checkpoints" / "final.pt")["step"] == 40

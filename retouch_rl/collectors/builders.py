@@ -8,27 +8,43 @@
 - ``distributed``: ``DistributedCollector(launcher="mp", backend="gloo")`` on loopback;
 - ``ray``: ``RayCollector`` on a local Ray cluster (``pip install retouch-rl[distributed]``).
 
-Every worker gets its own env factory with its own seed (``seed + worker``), and the factory
-appends the policy's ``StatePrimer``, so the carried state exists in every worker. The
-returned ``WorkerCollector`` forwards to the TorchRL collector, syncs weights with
-``sync_weights()`` after an update, and turns a worker crash into an error naming the worker and
-its seed.
+Every worker gets its own env factory with its own seed (``seed + worker``, or
+``worker_seeds``), and the factory appends the policy's ``StatePrimer``, so the carried state
+exists in every worker, plus a ``worker`` entry (the worker's index) on every step, so a batch
+from any collector tells which worker collected each step (``segments``). The returned
+``WorkerCollector`` forwards to the TorchRL collector, syncs weights with ``sync_weights()`` after
+an update, and turns a worker crash into an error naming the worker and its seed.
+
+The multi-process kinds spawn their workers, and a spawned worker re-imports the main script: a
+script that builds one at import time, outside ``if __name__ == "__main__":``, is refused before
+any worker starts (``check_main_guard``), since otherwise every worker fails in its bootstrap and
+the trainer waits on them.
 """
 from __future__ import annotations
 
+import ast
+import multiprocessing
+import os
 import re
 import signal
 import socket
+import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable, Iterator
 
+import torch
+
 from tensordict import TensorDictBase
-from torchrl.data import Composite
+from torchrl.data import Composite, Unbounded
 from torchrl.envs import EnvBase, TransformedEnv
 
 from retouch_rl.collectors.multirate_policy import StatePrimer
 
 COLLECTOR_KINDS = ("single", "multi_sync", "multi_async", "distributed", "ray")
+SPAWNING_KINDS = ("multi_sync", "multi_async", "distributed")  # worker processes that re-import __main__
+FINITE_KINDS = ("distributed", "ray")  # TorchRL stops these at once when total_frames is -1
+WORKER_KEY = "worker"  # () int64 on every step: the index of the worker that collected it
 
 
 @dataclass
@@ -50,9 +66,12 @@ class CollectorConfig:
 
     kind: str = "single"
     num_workers: int = 1
-    frames_per_batch: int = 64  # env steps per batch, across all workers and envs
-    total_frames: int = -1  # -1: until shut down
+    # Env steps per batch, across all workers and envs; multi_async: per batch of one worker.
+    frames_per_batch: int = 64
+    total_frames: int = -1  # -1: until shut down (single, multi_sync, multi_async only)
     seed: int = 0  # worker w's envs are seeded with seed + w
+    worker_seeds: tuple[int, ...] | None = None  # one env seed per worker instead of seed + w
+    max_frames_per_traj: int | None = None  # None: episodes end only when the env ends them
     num_threads: int = 1  # torch threads of the main process while workers run
     # Policy and env device. None (default) lets TorchRL infer it: naming one, even "cpu", makes
     # TorchRL 0.14's multi-process collectors share the string instruction as an mp.Array that
@@ -76,17 +95,61 @@ class CollectorConfig:
                 f"collector.frames_per_batch: expected >= num_workers ({self.num_workers}), "
                 f"got {self.frames_per_batch}"
             )
+        if self.kind in FINITE_KINDS and self.total_frames < 1:
+            # TorchRL's distributed and Ray collectors loop while collected < total_frames: with -1
+            # they yield no batch at all, and say nothing.
+            raise ValueError(
+                f"collector.total_frames: kind={self.kind} needs a finite total_frames >= 1, got "
+                f"{self.total_frames}; pass e.g. total_frames=frames_per_batch * the number of batches"
+            )
+        if self.worker_seeds is not None and len(self.worker_seeds) != self.num_workers:
+            raise ValueError(f"collector.worker_seeds: expected {self.num_workers} seeds (one per worker), "
+                             f"got {len(self.worker_seeds)}")
+        if self.max_frames_per_traj is not None and self.max_frames_per_traj < 1:
+            raise ValueError(f"collector.max_frames_per_traj: expected None or >= 1, got {self.max_frames_per_traj}")
+
+    def seeds(self) -> list[int]:
+        """The env seed of each worker."""
+        if self.worker_seeds is not None:
+            return [int(s) for s in self.worker_seeds]
+        return [self.seed + w for w in range(self.num_workers)]
+
+
+def resolve_collector(kind: str, workers: Any) -> tuple[str, int]:
+    """A recipe's ``collector`` and ``workers`` -> (TorchRL collector kind, number of workers).
+
+    ``workers=auto`` is 1 for ``single``, 2 for the other kinds, and for ``collector=auto``
+    min(2, cpu count); ``collector=auto`` is ``single`` for one worker and ``multi_sync`` for more.
+    """
+    kinds = ("auto", *COLLECTOR_KINDS)
+    if kind not in kinds:
+        raise ValueError(f"collector: expected one of {', '.join(kinds)}, got {kind!r}")
+    if workers in (None, "auto"):
+        workers = 1 if kind == "single" else 2 if kind != "auto" else max(1, min(2, os.cpu_count() or 1))
+    elif isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers: expected an integer >= 1 or auto, got {workers!r}")
+    if kind == "auto":
+        kind = "single" if workers == 1 else "multi_sync"
+    if kind == "single" and workers != 1:
+        raise ValueError(f"workers: collector=single runs 1 worker in this process, got {workers}; "
+                         "use collector=multi_sync (or another kind) for more")
+    if kind in ("multi_sync", "multi_async") and workers < 2:
+        raise ValueError(f"workers: collector={kind} needs >= 2 workers, got {workers}; use collector=single for one")
+    return kind, workers
 
 
 class EnvFactory:
-    """Picklable env constructor for one worker: ``make_env(..., seed)`` plus the policy primer.
+    """Picklable env constructor for one worker: ``make_env(..., seed)``, the policy primer and the
+    ``worker`` entry (``index``).
 
     With a ``worker`` index (envs built in a worker process) a failure to build the env names the
     worker and its seed, since the collector re-raises it in the trainer without saying who failed.
     """
 
-    def __init__(self, env_cfg: EnvConfig, seed: int, primer_spec: Composite | None, worker: int | None = None) -> None:
+    def __init__(self, env_cfg: EnvConfig, seed: int, primer_spec: Composite | None, worker: int | None = None,
+                 index: int = 0) -> None:
         self.env_cfg, self.seed, self.primer_spec, self.worker = env_cfg, int(seed), primer_spec, worker
+        self.index = index if worker is None else worker
 
     def __call__(self) -> EnvBase:
         from retouch_rl.envs import make_env  # imported in the worker, after spawn
@@ -103,15 +166,36 @@ class EnvFactory:
             raise RuntimeError(f"worker {self.worker} (env seed {self.seed}): {type(err).__name__}: {err}") from err
         if self.primer_spec is not None:
             env = TransformedEnv(env, StatePrimer(self.primer_spec.clone(), expand_specs=True))
-        return env
+        # State, not an observation: stored once per step, and a reset refills the same index.
+        tag = StatePrimer(Composite({WORKER_KEY: Unbounded((), dtype=torch.int64)}), default_value=self.index,
+                          expand_specs=True)
+        return TransformedEnv(env, tag)
 
 
-def env_factories(
-    env_cfg: EnvConfig, policy: Any, num_workers: int, seed: int, in_workers: bool = True
-) -> list[EnvFactory]:
-    """One factory per worker, seeded ``seed + w``, priming the policy's state when it has any."""
+def env_factories(env_cfg: EnvConfig, policy: Any, seeds: list[int], in_workers: bool = True) -> list[EnvFactory]:
+    """One factory per worker, seeded ``seeds[w]``, priming the policy's state when it has any."""
     spec = policy.state_spec() if callable(getattr(policy, "state_spec", None)) else None
-    return [EnvFactory(env_cfg, seed + w, spec, w if in_workers else None) for w in range(num_workers)]
+    return [EnvFactory(env_cfg, s, spec, w if in_workers else None, index=w) for w, s in enumerate(seeds)]
+
+
+def segments(batch: TensorDictBase) -> Iterator[tuple[int, int, TensorDictBase]]:
+    """``(worker, trajectory id, steps)`` for each run of one worker's trajectory in a collector batch,
+    in time order per worker.
+
+    ``batch`` is (T,) (single, multi_async: one worker's steps) or (W, T) (multi_sync, distributed,
+    ray: one row per worker). The worker comes from the ``worker`` entry, not the row, so every kind
+    reads the same; trajectory ids repeat across the workers of a distributed or Ray collector, so
+    a trajectory is the pair.
+    """
+    rows = batch.unsqueeze(0) if batch.ndim == 1 else batch
+    for row in rows.unbind(0):
+        worker, traj = row[WORKER_KEY].reshape(-1), row["collector", "traj_ids"].reshape(-1)
+        pair = torch.stack([worker, traj], -1)
+        _, counts = torch.unique_consecutive(pair, dim=0, return_counts=True)
+        start = 0
+        for n in counts.tolist():
+            yield int(worker[start]), int(traj[start]), row[start:start + n]
+            start += n
 
 
 class WorkerCrash(RuntimeError):
@@ -204,13 +288,68 @@ class WorkerCollector:
         return getattr(self.collector, name)
 
 
+def _is_main_guard(node: ast.stmt) -> bool:
+    """``if __name__ == "__main__":`` (either side of the ``==``)."""
+    if not isinstance(node, ast.If) or not isinstance(node.test, ast.Compare) or len(node.test.ops) != 1:
+        return False
+    sides = [node.test.left, *node.test.comparators]
+    names = {s.id for s in sides if isinstance(s, ast.Name)}
+    texts = {s.value for s in sides if isinstance(s, ast.Constant)}
+    return isinstance(node.test.ops[0], ast.Eq) and names == {"__name__"} and texts == {"__main__"}
+
+
+def line_is_guarded(source: str, line: int) -> bool:
+    """Whether line ``line`` of a module's ``source`` runs only under ``if __name__ == "__main__":``."""
+    body = ast.parse(source).body
+    while body:
+        node = next((n for n in body if n.lineno <= line <= (n.end_lineno or n.lineno)), None)
+        if node is None:
+            return False
+        if _is_main_guard(node) and any(n.lineno <= line <= (n.end_lineno or n.lineno) for n in node.body):
+            return True
+        body = [n for name in ("body", "orelse", "finalbody") for n in getattr(node, name, []) if isinstance(n, ast.stmt)]
+        body += [n for h in getattr(node, "handlers", []) for n in h.body]
+    return False
+
+
+def check_main_guard(kind: str) -> None:
+    """Refuse to start spawned workers from a main script's unguarded top-level code.
+
+    A spawned worker re-imports the main script as ``__mp_main__``; if the statement now starting
+    the workers is not under ``if __name__ == "__main__":``, each worker runs it again, Python's
+    spawn bootstrap raises in every worker, and TorchRL's trainer waits minutes for them. The
+    statement is the main module's own frame on the call stack; its line is looked up in the
+    script's source. Fork needs no re-import; ``python -c``, a REPL and notebooks have no script.
+    """
+    if kind not in SPAWNING_KINDS or (multiprocessing.get_start_method(allow_none=True) or "spawn") == "fork":
+        return
+    frame = sys._getframe(1)
+    while frame is not None and not (frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__main__"):
+        frame = frame.f_back
+    path = Path(frame.f_code.co_filename) if frame is not None else None
+    if path is None or not path.is_file():
+        return
+    try:
+        guarded = line_is_guarded(path.read_text(encoding="utf-8"), frame.f_lineno)
+    except (OSError, SyntaxError, UnicodeDecodeError):
+        return  # not a readable script: nothing to tell
+    if not guarded:
+        raise ValueError(
+            f"make_collector: {path}:{frame.f_lineno} starts {kind} worker processes at import time; each spawned "
+            f"worker re-imports {path.name} and would start its own, so put the script's code under "
+            f"if __name__ == \"__main__\":"
+        )
+
+
 def make_collector(cfg: CollectorConfig, env_cfg: EnvConfig, policy: Any) -> WorkerCollector:
     """Build the collector ``cfg.kind`` running ``policy`` on envs from ``env_cfg``."""
     from torchrl.collectors import Collector, MultiAsyncCollector, MultiSyncCollector
 
-    factories = env_factories(env_cfg, policy, cfg.num_workers, cfg.seed, in_workers=cfg.kind != "single")
+    check_main_guard(cfg.kind)
+    factories = env_factories(env_cfg, policy, cfg.seeds(), in_workers=cfg.kind != "single")
     seeds = [f.seed for f in factories]
-    common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames, device=cfg.device)
+    common = dict(frames_per_batch=cfg.frames_per_batch, total_frames=cfg.total_frames, device=cfg.device,
+                  max_frames_per_traj=cfg.max_frames_per_traj)
     # The env factories add the primer themselves; nothing else is needed from the policy.
     own = dict(auto_register_policy_transforms=False)
 

@@ -4,19 +4,33 @@ Each rollout is one episode from a seeded reset, ended by the env (success, prot
 leaving the workspace, or the task's timeout); its score is the rubric credit earned by the last
 step. The table follows the paper's layout: one row per setting, tasks as columns, mean score in
 percent, and the macro average over the row's tasks.
+
+The rollouts of a task and setting run in one of two ways (``EvalPlan.collector``):
+
+- ``single`` (default): ``env.rollout`` in this process, rollout ``i`` from an env reset with seed
+  ``seed + i`` and the policy's noise restarted from ``seed + i`` (``run_rollouts``);
+- any other TorchRL collector kind, on ``workers`` envs (``collector_rollouts``): worker ``w``'s
+  env is seeded ``seed + w`` once and plays its episodes back to back, each reset drawing the next
+  episode from that env's stream, with the policy's noise stream started from ``seed`` in every
+  worker. Worker ``w`` contributes its first ``rollouts // workers`` episodes (one more for the
+  first ``rollouts % workers`` workers), numbered worker-major, so the scores are a function of
+  ``(seed, workers)`` and not of which worker's batch arrives first.
 """
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
+import math
 from functools import partial
 from pathlib import Path
 from typing import Callable, Sequence
 
+import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 
 from retouch_rl.atomic import write_text_atomic
+from retouch_rl.collectors.builders import FINITE_KINDS, CollectorConfig, EnvConfig, make_collector, segments
 from retouch_rl.schema import Keys
 
 # Rollout timeouts in seconds [SPEC 7]; the env truncates by itself, this bounds the loop.
@@ -93,6 +107,72 @@ def run_rollouts(
     return scores, kept
 
 
+def worker_quotas(rollouts: int, workers: int) -> list[int]:
+    """Episodes each worker contributes: an even share, the first ``rollouts % workers`` one more."""
+    return [rollouts // workers + (w < rollouts % workers) for w in range(workers)]
+
+
+def collector_rollouts(
+    policy: Callable,
+    env_cfg: EnvConfig,
+    *,
+    kind: str,
+    workers: int,
+    rollouts: int,
+    seed: int,
+    max_steps: int,
+    keep: int = 0,
+    batch_steps: int = 200,
+) -> tuple[list[float], list[TensorDictBase]]:
+    """``rollouts`` episodes of at most ``max_steps`` on ``workers`` envs through the collector ``kind``.
+
+    Returns the scores in rollout order (worker-major: worker 0's episodes first) and the first
+    ``keep`` rollouts. Episodes past a worker's quota, and the unfinished ones at the end, are
+    dropped. ``batch_steps`` is the steps each worker runs per batch.
+    """
+    quotas = worker_quotas(rollouts, workers)
+    first = [sum(quotas[:w]) for w in range(workers)]
+    per_worker = min(batch_steps, max_steps)
+    frames = per_worker if kind == "multi_async" else per_worker * workers
+    # The synchronous distributed and Ray collectors need an end: enough batches for the longest quota.
+    total = -1 if kind not in FINITE_KINDS else math.ceil(max(quotas) * max_steps / per_worker) * frames
+    cfg = CollectorConfig(kind=kind, num_workers=workers, frames_per_batch=frames, total_frames=total, seed=seed,
+                          max_frames_per_traj=max_steps)
+    scores: list[float | None] = [None] * rollouts
+    finished, parts, kept = [0] * workers, {}, {}
+    collector = make_collector(cfg, env_cfg, policy)
+    try:
+        for batch in collector:
+            for w, traj, seg in segments(batch):
+                if finished[w] >= quotas[w]:
+                    continue
+                i = first[w] + finished[w]
+                if i < keep:
+                    parts.setdefault((w, traj), []).append(seg.clone())
+                if bool(seg["next", "done"][-1].all()):
+                    scores[i] = rollout_score(seg)
+                    finished[w] += 1
+                    if i < keep:
+                        kept[i] = torch.cat(parts.pop((w, traj)))
+            if finished == quotas:
+                break
+    finally:
+        collector.shutdown()
+    if finished != quotas:
+        raise RuntimeError(f"collector={kind}: the collector stopped after {sum(finished)} of {rollouts} episodes "
+                           f"(per worker {finished}, wanted {quotas})")
+    return [float(x) for x in scores], [kept[i] for i in sorted(kept)]
+
+
+def _control_dt(env_kwargs: dict) -> float:
+    """The control period ``make_env(**env_kwargs)`` runs at, without building an env."""
+    from retouch_rl.envs.config import SimConfig
+
+    rest = {k: v for k, v in env_kwargs.items() if k != "cfg"}
+    cfg = env_kwargs.get("cfg") or SimConfig()
+    return float((cfg.with_(**rest) if rest else cfg).control_dt)
+
+
 @dataclass
 class ScoreTable:
     """Per-rollout scores by setting and task, and their paper-style table."""
@@ -146,6 +226,18 @@ class EvalPlan:
     out_dir: str | Path = "eval"
     env_kwargs: dict = field(default_factory=dict)  # SimConfig fields for make_env (e.g. sensor=...)
     setting_params: dict | None = None  # overrides of the settings' parameters, for every task or keyed by task
+    collector: str = "single"  # single: env.rollout here; else a TorchRL collector kind (module docstring)
+    workers: int = 1  # envs of that collector (single: 1)
+    # The envs' task-id order. None: the policy's own (``policy.cfg.task_names``, also through a
+    # ``MultiRatePolicy``), else the built-in tasks, then user tasks (the experts).
+    task_names: tuple[str, ...] | None = None
+
+
+def _task_names_of(policy) -> tuple[str, ...] | None:
+    """The task list a policy numbers its tasks by (a ``ReTouchPolicy``, or one wrapped in
+    ``.policy``); None for policies without one (the scripted experts)."""
+    model = getattr(policy, "policy", policy)
+    return getattr(getattr(model, "cfg", None), "task_names", None)
 
 
 def evaluate(
@@ -174,22 +266,35 @@ def evaluate(
         raise ValueError(f"rollouts: expected >= 1, got {plan.rollouts}")
     table, out_dir = ScoreTable(label), Path(plan.out_dir)
     render = needs_images or plan.videos > 0
+    keep = plan.videos if render else 0
     for setting, tasks in plan.plan.items():
         for task in tasks:
             policy = make_policy()
-            env = make_env(task, setting, render=render, image_size=plan.image_size, seed=plan.seed,
-                           expert_labels=expert, setting_params=task_setting_params(plan.setting_params, task),
-                           **plan.env_kwargs)
-            reset_rng = getattr(policy, "reset_rng", None)
-            if callable(getattr(policy, "make_tensordict_primer", None)):
-                env = TransformedEnv(env, policy.make_tensordict_primer())
-            dt = float(getattr(env, "control_dt", CONTROL_DT))
-            steps = plan.max_steps or max_rollout_steps(task, dt)
-            scores, kept = run_rollouts(env, policy, rollouts=plan.rollouts, seed=plan.seed, max_steps=steps,
-                                        keep=plan.videos if render else 0, before_rollout=reset_rng,
-                                        desc=f"{label} {task}/{setting}" if progress is not None else None,
-                                        bar_position=bar_position)
-            env.close()
+            names = plan.task_names or _task_names_of(policy)
+            params = task_setting_params(plan.setting_params, task)
+            if plan.collector != "single":
+                # The env factories of the collector add the policy's primer in every worker.
+                dt = _control_dt(plan.env_kwargs)
+                steps = plan.max_steps or max_rollout_steps(task, dt)
+                env_cfg = EnvConfig(task=task, setting=setting, render=render, image_size=plan.image_size,
+                                    expert_labels=expert,
+                                    kwargs={"setting_params": params, "task_names": names, **plan.env_kwargs})
+                scores, kept = collector_rollouts(policy, env_cfg, kind=plan.collector, workers=plan.workers,
+                                                  rollouts=plan.rollouts, seed=plan.seed, max_steps=steps, keep=keep)
+            else:
+                env = make_env(task, setting, render=render, image_size=plan.image_size, seed=plan.seed,
+                               expert_labels=expert, setting_params=params, task_names=names,
+                               **plan.env_kwargs)
+                reset_rng = getattr(policy, "reset_rng", None)
+                if callable(getattr(policy, "make_tensordict_primer", None)):
+                    env = TransformedEnv(env, policy.make_tensordict_primer())
+                dt = float(getattr(env, "control_dt", CONTROL_DT))
+                steps = plan.max_steps or max_rollout_steps(task, dt)
+                scores, kept = run_rollouts(env, policy, rollouts=plan.rollouts, seed=plan.seed, max_steps=steps,
+                                            keep=keep, before_rollout=reset_rng,
+                                            desc=f"{label} {task}/{setting}" if progress is not None else None,
+                                            bar_position=bar_position)
+                env.close()
             table.add(setting, task, scores)
             for i, td in enumerate(kept):
                 write_rollout_video(td, out_dir / "videos" / f"{label}_{setting}_{task}_{i}.mp4", dt)

@@ -11,6 +11,10 @@
   file a killed save leaves, are never picked).
 
 Every file is checked against its stored sha256; every failure is one ``ValueError`` naming it.
+
+A policy numbers tasks by its ``cfg.task_names`` (the task list of the data it was trained on);
+``evaluable_tasks`` is what a recipe may roll it out on, and an env built with
+``task_names=policy.cfg.task_names`` hands it its own ids.
 """
 from __future__ import annotations
 
@@ -76,3 +80,28 @@ def load_policy(path: str | Path, *, training: bool = False) -> ReTouchPolicy:
             )
         return ReTouchPolicy.load_deployable(path)
     return load_training_checkpoint(path)
+
+
+def policy_task_names(path: str | Path) -> tuple[str, ...]:
+    """The task list (task-id order) of the policy ``load_policy(path)`` loads; it is loaded, so a
+    damaged file is named before any task is checked against it."""
+    return load_policy(path).cfg.task_names
+
+
+def evaluable_tasks(cfg) -> list[str]:
+    """The registered tasks a recipe may roll ``cfg``'s policy out on, after importing
+    ``cfg.task_modules``: every one for ``policy=expert`` (or before a checkpoint is named), else
+    those the checkpoint was trained on. Asking by name for a task it was not trained on is a
+    one-line ``ValueError`` naming the checkpoint and its tasks."""
+    from retouch_rl.envs.task import load_task_modules, registered_tasks
+
+    load_task_modules(cfg.get("task_modules"))
+    valid = list(registered_tasks())
+    if cfg.get("policy", "retouch") == "expert" or cfg.get("checkpoint") is None:
+        return valid
+    trained = policy_task_names(cfg.checkpoint)
+    asked = cfg.tasks if not isinstance(cfg.tasks, str) else [t.strip() for t in cfg.tasks.split(",")]
+    untrained = [t for t in asked if t in valid and t not in trained]
+    if untrained:
+        raise ValueError(f"tasks: the policy {cfg.checkpoint} was not trained on {untrained}; its tasks: {list(trained)}")
+    return [t for t in valid if t in trained]

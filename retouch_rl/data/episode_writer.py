@@ -5,6 +5,11 @@ memmap folder under a temporary name, fsynced, and renamed to ``episodes/ep_<ind
 ``os.replace``. Readers only ever see whole episodes; a crash leaves at most a ``.tmp-*`` folder,
 which the next writer removes. Episode indices are contiguous: the next index is the number of
 finished episodes, so a resumed writer neither overwrites nor skips any.
+
+This is the one way to bring your own recordings in (docs/dataset.md, "Your own data", has a
+runnable example): write each episode, then ``finalize_dataset(root)`` for the split and the train
+statistics. Write at least 2 episodes per task: the split holds one of every task out for testing,
+and training refuses an empty train or test split.
 """
 from __future__ import annotations
 
@@ -40,9 +45,14 @@ def flatten_steps(steps, prefix: str = "") -> dict[str, torch.Tensor]:
 class EpisodeWriter:
     """Creates (or reopens) a dataset folder and appends finished episodes to it.
 
+    Usage: ``writer = EpisodeWriter(root, tasks=[...], control_dt=0.02, image_shape=(H, W, 3))``,
+    ``writer.write(steps, task=..., success=True)`` per episode (>= 2 per task), then
+    ``finalize_dataset(root)``; the result opens as ``DemoDataset(root)``.
+
     Args:
         root: dataset folder; created when missing.
-        tasks: the task vocabulary; an episode's ``task_id`` is its index in this list.
+        tasks: the task vocabulary; an episode's ``task_id`` is its index in this list. Reopening
+            a folder with the stored list plus more tasks after it extends the stored list.
         control_dt: control period in seconds (the dataset's fps is ``1 / control_dt``).
         views: camera views stored per step.
         image_shape: ``(H, W, 3)`` of every stored image.
@@ -84,10 +94,16 @@ class EpisodeWriter:
             meta = fmt.parse_json(meta_path, "dataset metadata")
             fmt.check_schema_version(meta, meta_path)
             meta = fmt.check_json(meta, meta_path, "dataset metadata", keys=fmt.META_KEYS)
-            diff = [k for k, v in wanted.items() if meta.get(k) != v]
+            stored = meta.get("tasks")
+            # New tasks may follow the stored ones: the ids of the episodes already written stay.
+            extends = isinstance(stored, list) and stored == wanted["tasks"][: len(stored)]
+            diff = [k for k, v in wanted.items() if meta.get(k) != v and not (k == "tasks" and extends)]
             if diff:
                 details = "; ".join(f"{k}: stored {meta.get(k)!r}, requested {wanted[k]!r}" for k in diff if k != "layout")
                 raise ValueError(f"{meta_path}: existing dataset has a different configuration ({details or 'layout'})")
+            if stored != wanted["tasks"]:
+                meta = {**meta, "tasks": wanted["tasks"]}
+                fmt.write_json_atomic(meta_path, meta, seal=True)
             self.meta = meta
         else:
             (self.root / fmt.EPISODES_DIR).mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,8 @@
 """Gymnasium env of one task: ``gymnasium.make("retouch_rl/<Task>-v0", setting=..., render=...)``.
 
 Observation (a Dict): ``tactile`` (5, 120, 3) N, ``tactile_window`` (10, 5, 120, 3), ``proprio``
-(18,) rad, ``task_id`` (), ``instruction`` (text), and ``images`` -> ``wrist``/``front``/``side``
+(18,) rad, ``task_id`` () (the task's position in ``task_names``; default ``TASKS``, a task of your
+own appended), ``instruction`` (text), and ``images`` -> ``wrist``/``front``/``side``
 (H, W, 3) uint8 when ``render=True``. Action: (18,) absolute joint targets, clipped to the joint
 ranges. Reward: the rubric credit gained this step, so an episode's return is its score.
 ``info``: ``score`` (credit so far), ``success``, ``rubric`` items, ``termination`` (None while
@@ -16,6 +17,7 @@ finite state.
 from __future__ import annotations
 
 import string
+from collections.abc import Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -23,7 +25,7 @@ import numpy as np
 from retouch_rl.envs.config import SimConfig
 from retouch_rl.envs.render import MultiViewRenderer
 from retouch_rl.envs.sim import TactileHandSim
-from retouch_rl.envs.task import task_id
+from retouch_rl.envs.task import default_task_names, task_id
 from retouch_rl.schema import HISTORY, STATE_DIM, TACTILE_FRAME, VIEWS
 
 MAX_FORCE = 1e4  # N; bound of the tactile observation space (the protective stop is far below)
@@ -41,6 +43,7 @@ class TactileHandEnv(gym.Env):
         cfg: SimConfig | None = None,
         render_mode: str | None = None,
         setting_params: dict | None = None,
+        task_names: Sequence[str] | None = None,
     ):
         cfg = (cfg or SimConfig()).with_(image_size=image_size)
         self.sim = TactileHandSim(task, setting, cfg, setting_params)
@@ -49,7 +52,9 @@ class TactileHandEnv(gym.Env):
         self.render_mode = render_mode
         self._renderer: MultiViewRenderer | None = None
         self.instruction = self.sim.task.instruction
-        self.task_id = task_id(self.task_name)
+        # A policy numbers tasks as its training data did: pass its list to give it its own ids.
+        self.task_names = tuple(task_names) if task_names is not None else default_task_names(self.task_name)
+        self.task_id = task_id(self.task_name, self.task_names)
         self.control_dt = cfg.control_dt
         lo, hi = self.sim.low.astype(np.float32), self.sim.high.astype(np.float32)
         self.action_space = gym.spaces.Box(lo, hi, (STATE_DIM,), np.float32)
@@ -57,7 +62,7 @@ class TactileHandEnv(gym.Env):
             "tactile": gym.spaces.Box(-MAX_FORCE, MAX_FORCE, TACTILE_FRAME, np.float32),
             "tactile_window": gym.spaces.Box(-MAX_FORCE, MAX_FORCE, (HISTORY, *TACTILE_FRAME), np.float32),
             "proprio": gym.spaces.Box(lo - np.pi, hi + np.pi, (STATE_DIM,), np.float32),
-            "task_id": gym.spaces.Discrete(7),
+            "task_id": gym.spaces.Discrete(len(self.task_names)),
             "instruction": gym.spaces.Text(max_length=256, charset=string.printable),
         }
         if self.render_images:

@@ -1,8 +1,16 @@
 """The ``Task`` interface and the task registry.
 
-A task is one file under ``retouch_rl/envs/tasks/`` that subclasses ``Task`` and decorates it with
-``@register_task``; the registry imports every module of that package on first use, so adding a
-task touches no shared file. See ``docs/envs.md`` for a walk-through.
+A task is a ``Task`` subclass decorated with ``@register_task``, in any file. The seven paper tasks
+live in ``retouch_rl/envs/tasks/``; the registry imports that package on first use. A task of
+your own is registered by importing its file before ``make_env`` (``@register_task`` runs then),
+by an installed package's entry point in the ``retouch_rl.tasks`` group (loaded on first use), or
+by a recipe's ``task_modules=[path/to/my_task.py, my_pkg.tasks]`` (``load_task_modules``). The
+sources loaded that way are exported in ``RETOUCH_RL_TASK_MODULES`` so that spawned worker
+processes re-import them. See ``docs/envs.md`` for a walk-through.
+
+Task ids are positions in a task list: a dataset's ``tasks`` (its meta), a policy's
+``PolicyConfig.task_names``, an env's ``task_names``. The default list is ``TASKS``, with a task of
+your own appended after the seven (``default_task_names``).
 
 The life of a task inside an env (``TactileHandSim``):
 
@@ -25,9 +33,15 @@ parameters; the values of an episode are ``self.p``.
 from __future__ import annotations
 
 import importlib
-from abc import ABC, abstractmethod
+import importlib.metadata
+import importlib.util
+import os
 import pkgutil
-from collections.abc import Mapping
+import sys
+import zlib
+from abc import ABC, abstractmethod
+from collections.abc import Mapping, Sequence
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Iterator
 
@@ -202,40 +216,156 @@ class UnknownTaskError(ValueError, KeyError):
 _REGISTRY: dict[str, type[Task]] = {}
 _LOADED = False
 _BROKEN: dict[str, Exception] = {}  # task module -> why it failed to import
+BUILTIN_PACKAGE = "retouch_rl.envs.tasks"
+ENTRY_POINT_GROUP = "retouch_rl.tasks"  # installed plugins: each entry point names a module or a Task class
+TASK_MODULES_ENV = "RETOUCH_RL_TASK_MODULES"  # os.pathsep-separated task sources, read by every new process
 
 
 def register_task(cls: type[Task]) -> type[Task]:
-    """Class decorator: make a ``Task`` subclass available to ``make_env`` by its ``name``."""
-    if cls.name not in TASKS:
-        raise ValueError(f"register_task: {cls.__name__}.name = {cls.name!r} is not one of {list(TASKS)}")
+    """Class decorator: make a ``Task`` subclass available to ``make_env`` by its ``name``.
+
+    The name must be a Python identifier (it appears in env ids and file names) and may not be a
+    built-in task's unless the class is that built-in one; registering the same class again (a
+    reimported module) replaces it."""
+    if not (isinstance(cls, type) and issubclass(cls, Task)):
+        raise ValueError(f"register_task: expected a Task subclass, got {cls!r}")
+    where = f"{cls.__module__}.{cls.__qualname__}"
+    if not isinstance(cls.name, str) or not cls.name.isidentifier():
+        raise ValueError(f"register_task: {where}.name = {cls.name!r}; expected a Python identifier such as 'MyTask'")
+    if cls.name in TASKS and not cls.__module__.startswith(BUILTIN_PACKAGE + "."):
+        raise ValueError(f"register_task: {where}.name = {cls.name!r} is a built-in task's name; choose another")
+    old = _REGISTRY.get(cls.name)
+    if old is not None and (old.__module__, old.__qualname__) != (cls.__module__, cls.__qualname__):
+        raise ValueError(f"register_task: task {cls.name!r} is already registered by "
+                         f"{old.__module__}.{old.__qualname__}; {where} needs another name")
     if "standard" not in cls.settings:
         raise ValueError(f"register_task: {cls.name} settings {cls.settings} must include 'standard'")
     _REGISTRY[cls.name] = cls
+    _register_gym_id(cls.name)
+    _export_source(cls.__module__)
     return cls
 
 
+def _export_source(module: str) -> None:
+    """Name a plainly imported task module in ``RETOUCH_RL_TASK_MODULES``, so that spawned workers
+    import it too (``load_task_modules`` exports files itself; a script's ``__main__`` is rerun by
+    spawn anyway; the built-ins load by themselves)."""
+    if module == "__main__" or module.startswith((BUILTIN_PACKAGE + ".", "retouch_rl_user_tasks.", "__mp_main__")):
+        return
+    known = _env_sources()
+    if module not in known:
+        os.environ[TASK_MODULES_ENV] = os.pathsep.join([*known, module])
+
+
+def _register_gym_id(name: str) -> None:
+    """``gymnasium.make("retouch_rl/<name>-v0")`` for every registered task."""
+    import gymnasium as gym
+
+    env_id = f"retouch_rl/{name}-v0"
+    if env_id not in gym.registry:
+        gym.register(id=env_id, entry_point="retouch_rl.envs.gym_env:TactileHandEnv", kwargs={"task": name},
+                     max_episode_steps=None,  # the env truncates at the task's own timeout
+                     disable_env_checker=True)
+
+
 def _load_tasks() -> None:
-    """Import every module in ``retouch_rl.envs.tasks``; each registers its task. A module that
-    fails to import is remembered, so one broken task file does not take the others down; asking
-    for a task that is not registered then names the failure."""
+    """Import the built-in tasks, the ``retouch_rl.tasks`` entry points and the sources named in
+    ``RETOUCH_RL_TASK_MODULES``; each registers its tasks. A module that fails to import is
+    remembered, so one broken task file does not take the others down; asking for a task that is
+    not registered then names the failure."""
     global _LOADED
     if _LOADED:
         return
+    _LOADED = True  # first: a task module that asks the registry does not recurse
     from retouch_rl.envs import tasks
 
     for info in pkgutil.iter_modules(tasks.__path__):
-        module = f"{tasks.__name__}.{info.name}"
+        _try_import(f"{tasks.__name__}.{info.name}", lambda m=f"{tasks.__name__}.{info.name}": importlib.import_module(m))
+    for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP):
+        _try_import(f"entry point {ep.name} = {ep.value}", lambda ep=ep: _register_loaded(ep.load()))
+    for source in _env_sources():
+        _try_import(source, lambda source=source: import_task_source(source))
+
+
+def _try_import(label: str, load) -> None:
+    try:
+        load()
+    except Exception as err:  # noqa: BLE001 - reported when a task is asked for
+        _BROKEN[label] = err
+
+
+def _register_loaded(obj) -> None:
+    """An entry point may name a module (its classes register themselves) or a Task class."""
+    if isinstance(obj, type) and issubclass(obj, Task) and _REGISTRY.get(obj.name) is not obj:
+        register_task(obj)
+
+
+def _env_sources() -> list[str]:
+    return [s for s in os.environ.get(TASK_MODULES_ENV, "").split(os.pathsep) if s]
+
+
+def _is_file_source(source: str) -> bool:
+    return source.endswith(".py") or "/" in source or os.sep in source
+
+
+def import_task_source(source: str):
+    """Import one task source: a ``.py`` file (by path, under a module name derived from its
+    absolute path, so importing it twice runs it once) or a dotted module name."""
+    if not _is_file_source(source):
+        return importlib.import_module(source)
+    path = Path(source).resolve()
+    name = f"retouch_rl_user_tasks.{path.stem}_{zlib.crc32(str(path).encode()):08x}"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # before running it: dataclasses and pickling look the module up
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        sys.modules.pop(name, None)
+        raise
+    return module
+
+
+def load_task_modules(sources, field: str = "task_modules") -> list[str]:
+    """Import the task sources of a recipe's ``task_modules`` (``None``, or a list of ``.py`` file
+    paths and dotted module names), export them in ``RETOUCH_RL_TASK_MODULES`` for worker processes,
+    and return them (file paths made absolute). Every failure is one ``ValueError`` naming ``field``."""
+    if sources is None:
+        return []
+    if isinstance(sources, str):  # one source, or "a.py,b.py" as typed on a command line
+        sources = [s.strip() for s in sources.split(",")]
+    if not isinstance(sources, Sequence) or not all(isinstance(s, str) and s for s in sources):
+        raise ValueError(f"{field}: expected a list of task files or modules, e.g. [examples/tutorial_task.py, "
+                         f"my_pkg.tasks], got {sources!r}")
+    _load_tasks()  # the built-ins first: a user file may import them
+    loaded = []
+    for source in sources:
+        if _is_file_source(source):
+            if not source.endswith(".py"):
+                raise ValueError(f"{field}: {source!r} is not a .py file (expected a task file or a dotted module name)")
+            if not Path(source).is_file():
+                raise ValueError(f"{field}: no such task file {source!r} (relative paths start at {Path.cwd()})")
+            source = str(Path(source).resolve())
         try:
-            importlib.import_module(module)
-        except Exception as err:  # noqa: BLE001 - reported when a task is asked for
-            _BROKEN[module] = err
-    _LOADED = True
+            import_task_source(source)
+        except ModuleNotFoundError as err:
+            raise ValueError(f"{field}: cannot import {source!r} ({err}); expected a .py file or an importable module name") from err
+        except Exception as err:
+            why = " ".join(str(err).split())
+            raise ValueError(f"{field}: importing {source!r} failed: {type(err).__name__}: {why}") from err
+        loaded.append(source)
+    known = _env_sources()
+    os.environ[TASK_MODULES_ENV] = os.pathsep.join(known + [s for s in loaded if s not in known])
+    return loaded
 
 
 def registered_tasks() -> tuple[str, ...]:
-    """Names of the tasks implemented so far, in ``TASKS`` order."""
+    """Names of the registered tasks: the built-ins in ``TASKS`` order, then the others in the
+    order they were registered."""
     _load_tasks()
-    return tuple(t for t in TASKS if t in _REGISTRY)
+    return tuple(t for t in TASKS if t in _REGISTRY) + tuple(t for t in _REGISTRY if t not in TASKS)
 
 
 def task_class(name: str) -> type[Task]:
@@ -243,11 +373,12 @@ def task_class(name: str) -> type[Task]:
     _load_tasks()
     if name not in _REGISTRY:
         if _BROKEN:
-            why = "; ".join(f"{m}: {type(e).__name__}: {e}" for m, e in _BROKEN.items())
+            why = "; ".join(f"{m}: {type(e).__name__}: {' '.join(str(e).split())}" for m, e in _BROKEN.items())
             raise UnknownTaskError(f"task {name!r} is not registered; these task modules failed to import: {why}")
         if name in TASKS:
             raise UnknownTaskError(f"task {name!r} is not implemented in this build; available: {list(registered_tasks())}")
-        raise UnknownTaskError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")
+        raise UnknownTaskError(f"unknown task {name!r}; valid tasks: {list(registered_tasks())} (a task of your own: "
+                               "task_modules=[my_task.py], register_task before make_env, or a retouch_rl.tasks entry point)")
     return _REGISTRY[name]
 
 
@@ -271,10 +402,18 @@ def task_setting_params(setting_params: Mapping | None, task: str) -> dict | Non
     return dict(given) if given else None
 
 
-def task_id(name: str) -> int:
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {list(TASKS)}")
-    return TASKS.index(name)
+def default_task_names(name: str) -> tuple[str, ...]:
+    """The task list an env of ``name`` numbers its ``task_id`` in when given none: ``TASKS``, with
+    a task of your own appended (the list ``collect`` writes for one such task)."""
+    return TASKS if name in TASKS else (*TASKS, name)
+
+
+def task_id(name: str, names: Sequence[str] | None = None) -> int:
+    """``name``'s position in the task list ``names`` (default: ``default_task_names(name)``)."""
+    names = tuple(names) if names is not None else default_task_names(name)
+    if name not in names:
+        raise ValueError(f"task_names: task {name!r} is not in the task list {list(names)}")
+    return names.index(name)
 
 
 class _Settings(Mapping):

@@ -11,6 +11,8 @@ than a process hop on two cores (``benchmarks/bench_env.py`` measures it).
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
@@ -39,14 +41,15 @@ class TactileHandTorchEnv(EnvBase):
         device: str | torch.device | None = None,  # None: CPU tensors with no device tag, so a
         # Collector with default options (policy device None) need not cast every step's TensorDict
         setting_params: dict | None = None,
+        task_names: Sequence[str] | None = None,
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs: expected >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
         batch = torch.Size([self.num_envs]) if self.num_envs > 1 else torch.Size([])
         super().__init__(batch_size=batch, device=device)
-        self.envs = [TactileHandEnv(task, setting, render, image_size, cfg, setting_params=setting_params)
-                     for _ in range(self.num_envs)]
+        self.envs = [TactileHandEnv(task, setting, render, image_size, cfg, setting_params=setting_params,
+                                    task_names=task_names) for _ in range(self.num_envs)]
         self.task = task
         self.setting = setting
         self.render_images = bool(render)
@@ -68,7 +71,7 @@ class TactileHandTorchEnv(EnvBase):
             Keys.TACTILE: Unbounded((*b, *TACTILE_FRAME), dtype=torch.float32),
             Keys.TACTILE_WINDOW: Unbounded((*b, HISTORY, *TACTILE_FRAME), dtype=torch.float32),
             Keys.PROPRIO: Unbounded((*b, STATE_DIM), dtype=torch.float32),
-            Keys.TASK_ID: Categorical(7, shape=b, dtype=torch.int64),
+            Keys.TASK_ID: Categorical(len(self.envs[0].task_names), shape=b, dtype=torch.int64),
             Keys.SCORE: Bounded(0.0, 1.0, shape=b, dtype=torch.float32),
             Keys.SUCCESS: Categorical(2, shape=b, dtype=torch.bool),
             Keys.INSTRUCTION: NonTensor(shape=b, example_data=self.instruction),
@@ -189,12 +192,15 @@ def make_env(
     seed: int = 0,
     expert_labels: bool = False,
     setting_params: dict | None = None,
+    task_names: Sequence[str] | None = None,
     **kw,
 ) -> TactileHandTorchEnv:
-    """A TorchRL env of ``task`` (one of ``TASKS``) in ``setting`` (one of ``SETTINGS[task]``).
+    """A TorchRL env of ``task`` (a registered task: ``registered_tasks()``) in ``setting`` (one of
+    ``SETTINGS[task]``).
 
     ``setting_params`` overrides the setting's parameters (``Task.params``; ``retouch-rl show-env``
-    lists them). Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or
+    lists them). ``task_names`` is the task list ``task_id`` indexes (a policy's
+    ``cfg.task_names``; default ``default_task_names(task)``). Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or
     ``cfg=SimConfig(...)``.
     """
     cfg = kw.pop("cfg", None) or SimConfig()
@@ -204,4 +210,4 @@ def make_env(
         raise ValueError(f"make_env: unknown options {unknown}; valid SimConfig fields: {sorted(fields)}")
     cfg = cfg.with_(**kw) if kw else cfg
     return TactileHandTorchEnv(task, setting, num_envs, render, image_size, seed, expert_labels, cfg,
-                               setting_params=setting_params)
+                               setting_params=setting_params, task_names=task_names)

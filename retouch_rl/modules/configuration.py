@@ -85,7 +85,8 @@ class PolicyConfig:
     # Language: instruction bytes (no tokenizer to download), grouped into byte patches; + task id.
     max_text_bytes: int = 64
     text_patch: int = 4
-    num_tasks: int = 7
+    num_tasks: int = 7  # rows of the task embedding (+1 "unknown"); train sets it from the dataset's task list
+    tasks: tuple[str, ...] = ()  # the task names in task-id order; () is the built-in seven (TASKS)
     # Context backbone (the VLM's place): per-layer K/V are cached once per chunk.
     num_layers: int = 4  # shared by the backbone and both experts (layer-wise joint attention)
     ctx_dim: int = 384
@@ -116,6 +117,7 @@ class PolicyConfig:
     def __post_init__(self) -> None:
         self.views = tuple(self.views)
         self.time_beta = tuple(self.time_beta)
+        self.tasks = tuple(self.tasks)
         self.validate()
 
     @property
@@ -126,6 +128,26 @@ class PolicyConfig:
     def num_slots(self) -> int:
         """Foresight-query / future-tactile tokens (20), 0 for variants without them."""
         return NUM_SLOTS if self.switches.foresight else 0
+
+    @property
+    def task_names(self) -> tuple[str, ...]:
+        """The task of each task id: ``tasks``, or the built-in seven when none are stored (a
+        checkpoint saved before task lists were stored, or one trained on the built-in list)."""
+        if self.tasks:
+            return self.tasks
+        from retouch_rl.envs.task import TASKS
+
+        if self.num_tasks != len(TASKS):
+            raise ValueError(f"tasks: this config has {self.num_tasks} task ids and no task names; "
+                             f"only the built-in {len(TASKS)} are known by default")
+        return TASKS
+
+    def task_id(self, task: str) -> int:
+        """The policy's id of ``task``; a task it was not trained on is a ``ValueError``."""
+        names = self.task_names
+        if task not in names:
+            raise ValueError(f"task: the policy was not trained on {task!r}; its tasks: {list(names)}")
+        return names.index(task)
 
     @property
     def tokens_per_view(self) -> int:
@@ -163,6 +185,10 @@ class PolicyConfig:
             raise ValueError(f"align_layer: expected 1..{self.num_layers}, got {self.align_layer}")
         if self.flow_steps < 1:
             raise ValueError(f"flow_steps: expected >= 1, got {self.flow_steps}")
+        if self.num_tasks < 1:
+            raise ValueError(f"num_tasks: expected >= 1, got {self.num_tasks}")
+        if self.tasks and (len(self.tasks) != self.num_tasks or len(set(self.tasks)) != len(self.tasks)):
+            raise ValueError(f"tasks: expected {self.num_tasks} distinct task names (num_tasks), got {list(self.tasks)}")
 
     # --- presets and Hydra -------------------------------------------------------------------
     @classmethod
@@ -191,8 +217,11 @@ class PolicyConfig:
         return cls(**{"actions": "absolute", **values})
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly dict (tuples as lists); ``PolicyConfig.from_stored(d)`` round-trips it."""
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+        """JSON-friendly dict (tuples as lists); ``PolicyConfig.from_stored(d)`` round-trips it. The
+        built-in task list (``tasks=()``) is left out, so the config of a policy over the seven
+        tasks reads as before task names were stored (its runs still resume)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()
+                if not (k == "tasks" and not v)}
 
 
 PRESETS: dict[str, PolicyConfig] = {

@@ -259,11 +259,12 @@ class ReTouchPolicy(TensorDictModuleBase):
         return RefinementOperator(self.fae, self.cfg.flow_steps)
 
     # --- carried state for a TorchRL collector -----------------------------------------------------
-    def state_spec(self, batch_size: tuple[int, ...] = ()):
-        """``Composite`` of everything ``refine`` reads under ``Keys.POLICY``, fixed shapes per preset."""
+    def state_spec(self, batch_size: int | tuple[int, ...] = ()):
+        """``Composite`` of everything ``refine`` reads under ``Keys.POLICY``, fixed shapes per preset;
+        ``batch_size`` is a shape, or an int for ``(batch_size,)``."""
         from torchrl.data import Composite, Unbounded
 
-        c, bs = self.cfg, torch.Size(batch_size)
+        c, bs = self.cfg, torch.Size([batch_size] if isinstance(batch_size, int) else batch_size)
         kv = (c.num_layers, c.kv_heads, self.backbone.context_len, c.head_dim)
         context = Composite(
             k=Unbounded(shape=(*bs, *kv)),

@@ -1,11 +1,12 @@
 """Collect scripted-expert demonstrations into a dataset folder (keeps successful episodes only).
 
-``retouch-rl collect task=<name|all> episodes=N setting=standard out=<dir> [num_workers=auto]``
+``retouch-rl collect task=<name|all> episodes=N setting=standard out=<dir> [collector=auto workers=auto]``
 
 ``episodes`` is the number of successful demonstrations wanted per task. The experts run in the
-real MuJoCo envs through a TorchRL collector (``Collector``, or ``MultiSyncCollector`` with one env
-process per worker); finished trajectories are cut out of the collector's batches by their
-``("collector", "traj_ids")``, failed ones are counted and dropped, successful ones are written
+real MuJoCo envs through ``retouch_rl.collectors.builders.make_collector`` (``collector=auto``:
+``Collector`` for one worker, ``MultiSyncCollector`` with one env process per worker otherwise; or
+any kind the builder has); finished trajectories are cut out of the collector's batches by their
+worker and ``("collector", "traj_ids")``, failed ones are counted and dropped, successful ones are written
 atomically by ``EpisodeWriter``. Rerunning the same command resumes: the episodes already stored
 count, and each run of a task draws fresh env seeds, so nothing is duplicated or lost. A run's
 seed round is past the one ``collect_state.json`` counts and past every round whose seeds a stored
@@ -16,8 +17,6 @@ the end.
 """
 from __future__ import annotations
 
-import functools
-import os
 import time
 import zlib
 from pathlib import Path
@@ -27,7 +26,9 @@ import torch
 from omegaconf import DictConfig
 from tqdm import tqdm
 
-from retouch_rl.collectors.builders import shutdown_collector
+from retouch_rl.collectors.builders import (
+    FINITE_KINDS, CollectorConfig, EnvConfig, make_collector, resolve_collector, segments,
+)
 from retouch_rl.data import EpisodeWriter, finalize_dataset
 from retouch_rl.data import format as fmt
 from retouch_rl.data.dataset import read_episode_json
@@ -35,7 +36,7 @@ from retouch_rl.envs.sensor import SensorConfig
 from retouch_rl.envs.config import SimConfig
 from retouch_rl.layout import builtin_layout
 from retouch_rl.schema import VIEWS, Keys
-from retouch_rl.training.runtime import check_float, check_int, setting_params
+from retouch_rl.training.runtime import check_float, check_int, resolve_run_dir, setting_params
 
 STATE_FILE = "collect_state.json"
 MIN_EPISODES_PER_TASK = 2  # one to train on, one held out
@@ -43,29 +44,41 @@ STEP_KEYS = (Keys.TACTILE, Keys.PROPRIO, Keys.ACTION)
 
 
 def resolve_tasks(task: str, setting: str) -> list[str]:
-    """``all`` -> every implemented task offering ``setting``; else the one task, validated."""
-    from retouch_rl.envs import SETTINGS, TASKS, registered_tasks
+    """``all`` -> every registered task offering ``setting`` (a task of your own once its
+    ``task_modules`` are loaded); else the one task, validated."""
+    from retouch_rl.envs import SETTINGS, registered_tasks
 
     if task == "all":
         tasks = [t for t in registered_tasks() if setting in SETTINGS[t]]
         if not tasks:
             raise ValueError(f"setting: no implemented task offers {setting!r}; implemented tasks: {list(registered_tasks())}")
         return tasks
-    if task not in TASKS:
-        raise ValueError(f"task: unknown task {task!r}; valid: 'all' or one of {list(TASKS)}")
     if task not in registered_tasks():
-        raise ValueError(f"task: {task!r} is not implemented yet; implemented tasks: {list(registered_tasks())}")
+        raise ValueError(f"task: unknown task {task!r}; valid: 'all' or one of {list(registered_tasks())} "
+                         "(a task of your own: task_modules=[my_task.py])")
     if setting not in SETTINGS[task]:
         raise ValueError(f"setting: {setting!r} is not a setting of {task}; valid: {list(SETTINGS[task])}")
     return [task]
 
 
-def resolve_workers(num_workers) -> int:
-    if num_workers in (None, "auto"):
-        return max(1, min(2, (os.cpu_count() or 1)))
-    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
-        raise ValueError(f"num_workers: expected an integer >= 1 or 'auto', got {num_workers!r}")
-    return num_workers
+def dataset_tasks(out: Path, tasks: list[str]) -> list[str]:
+    """The dataset's task list (its task ids): the stored one, or ``TASKS``, with the tasks of your
+    own that this run collects appended, so existing ids never change."""
+    from retouch_rl.envs import TASKS
+
+    meta = out / fmt.META_FILE
+    known = list(fmt.read_json(meta, "dataset metadata")["tasks"]) if meta.exists() else list(TASKS)
+    return known + [t for t in tasks if t not in known]
+
+
+def collector_choice(cfg: DictConfig) -> tuple[str, int]:
+    """``collector`` and ``workers`` -> (kind, workers)."""
+    return resolve_collector(str(cfg.get("collector", "auto")), cfg.get("workers", "auto"))
+
+
+def dataset_folder(cfg: DictConfig) -> Path:
+    """``out``, else ``demos/`` in the run folder (the run folder itself holds Hydra's ``.hydra/``)."""
+    return Path(str(cfg.out)) if cfg.get("out") else resolve_run_dir(cfg, "collect") / "demos"
 
 
 def check_config(cfg: DictConfig) -> list[str]:
@@ -73,9 +86,7 @@ def check_config(cfg: DictConfig) -> list[str]:
     from retouch_rl.envs.params import resolve
     from retouch_rl.envs.task import task_class, task_setting_params
 
-    if not cfg.get("out"):
-        raise ValueError("out: expected the dataset folder to write, e.g. out=data/xht_sim")
-    out = Path(str(cfg.out))
+    out = dataset_folder(cfg)
     if out.exists() and not out.is_dir():
         raise ValueError(f"out: {out} is a file; expected a dataset folder (a new one, or one to resume)")
     if out.is_dir() and not (out / fmt.META_FILE).exists() and any(p.name != fmt.EPISODES_DIR for p in out.iterdir()):
@@ -88,11 +99,14 @@ def check_config(cfg: DictConfig) -> list[str]:
     check_int(cfg, "frames_per_batch", 1)
     check_int(cfg, "max_attempts_factor", 1)
     check_int(cfg, "seed", 0)  # SeedSequence entropy is non-negative
-    resolve_workers(cfg.get("num_workers"))
+    collector_choice(cfg)
     check_float(cfg, "test_fraction", 0.0, 1.0, high_open=True)
     if not isinstance(cfg.get("progress"), bool):
         raise ValueError(f"progress: expected true or false, got {cfg.get('progress')!r}")
     SimConfig().with_(image_size=int(cfg.image_size), sensor=SensorConfig.from_dict(cfg.sensor))
+    from retouch_rl.envs.task import load_task_modules
+
+    load_task_modules(cfg.get("task_modules"))  # before the task name is checked
     tasks = resolve_tasks(str(cfg.task), str(cfg.setting))
     for t in tasks:  # an unknown or out-of-range setting parameter fails here, not in a worker
         resolve(task_class(t).param_spec(cfg.setting), task_setting_params(setting_params(cfg), t), f"setting_params of {t} ({cfg.setting})")
@@ -123,18 +137,26 @@ def round_seed(seed: int, task_id: int, setting: str, rnd: int, worker: int) -> 
     return int(ss.generate_state(1)[0] % (2**31))
 
 
-def make_collector(env_fns: list, frames_per_batch: int):
-    from torchrl.collectors import Collector, MultiSyncCollector
+def expert_collector(cfg: DictConfig, task: str, params: dict | None, seeds: list[int], max_attempts: int):
+    """The collector ``collector``/``workers`` of ``cfg`` playing the scripted expert, worker w's env
+    seeded ``seeds[w]``; ``frames_per_batch`` is per worker.
 
-    from retouch_rl.envs import expert_policy
+    The distributed and Ray collectors need a frame budget: every attempt of the run, plus one
+    unfinished episode per worker, at the task's longest episode (its timeout).
+    """
+    from retouch_rl.envs import CONTROL_DT, expert_policy
+    from retouch_rl.envs.task import task_class
 
-    if len(env_fns) == 1:
-        return Collector(env_fns[0], expert_policy(), frames_per_batch=frames_per_batch, total_frames=-1,
-                         auto_register_policy_transforms=False)
-    return MultiSyncCollector(
-        env_fns, expert_policy(), frames_per_batch=frames_per_batch * len(env_fns), total_frames=-1, num_threads=1,
-        auto_register_policy_transforms=False,  # the expert copies a label: it needs no env transforms
-    )
+    kind, workers = collector_choice(cfg)
+    per_worker = int(cfg.frames_per_batch)
+    frames = per_worker if kind == "multi_async" else per_worker * workers
+    longest = int(round(task_class(task).timeout_s / CONTROL_DT)) + 1
+    total = -1 if kind not in FINITE_KINDS else -(-(max_attempts + workers) * longest // frames) * frames
+    env_cfg = EnvConfig(task=task, setting=str(cfg.setting), render=True, image_size=int(cfg.image_size),
+                        expert_labels=True,
+                        kwargs={"sensor": SensorConfig.from_dict(cfg.sensor), "setting_params": params})
+    return make_collector(CollectorConfig(kind=kind, num_workers=workers, frames_per_batch=frames, total_frames=total,
+                                          worker_seeds=tuple(seeds)), env_cfg, expert_policy())
 
 
 class TrajectoryCutter:
@@ -145,21 +167,16 @@ class TrajectoryCutter:
         self.open: dict[tuple[int, int], list] = {}
 
     def feed(self, batch):
-        """``batch``: (T,) or (W, T) collector output. Yields (worker, steps, score, success, instruction)."""
-        rows = batch.unsqueeze(0) if batch.ndim == 1 else batch
-        for w in range(rows.shape[0]):
-            row = rows[w]
-            traj = row["collector", "traj_ids"]
-            for tid in torch.unique_consecutive(traj).tolist():
-                seg = row[traj == tid]
-                self.open.setdefault((w, tid), []).append(self._steps(seg))
-                last = seg[-1]
-                if bool(last["next", "done"].reshape(-1)[0]):
-                    parts = self.open.pop((w, tid))
-                    steps = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
-                    text = last.get(Keys.INSTRUCTION)
-                    text = text if isinstance(text, str) else str(getattr(text, "data", text))
-                    yield w, steps, float(last["next", Keys.SCORE]), bool(last["next", Keys.SUCCESS]), text
+        """``batch``: any collector's output (``segments``). Yields (worker, steps, score, success, instruction)."""
+        for w, tid, seg in segments(batch):
+            self.open.setdefault((w, tid), []).append(self._steps(seg))
+            last = seg[-1]
+            if bool(last["next", "done"].reshape(-1)[0]):
+                parts = self.open.pop((w, tid))
+                steps = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+                text = last.get(Keys.INSTRUCTION)
+                text = text if isinstance(text, str) else str(getattr(text, "data", text))
+                yield w, steps, float(last["next", Keys.SCORE]), bool(last["next", Keys.SUCCESS]), text
 
     def _steps(self, seg) -> dict[str, torch.Tensor]:
         out = {k: seg[k].clone() for k in STEP_KEYS}
@@ -170,7 +187,6 @@ class TrajectoryCutter:
 
 
 def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict, bar: tqdm) -> dict:
-    from retouch_rl.envs import make_env
     from retouch_rl.envs.task import task_id as task_index, task_setting_params
 
     key = f"{task}/{cfg.setting}"
@@ -186,20 +202,14 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
     st = state.setdefault(key, {"runs": 0, "attempts": 0, "rejected": 0})
     if need <= 0:
         return st
-    workers = resolve_workers(cfg.num_workers)
+    workers = collector_choice(cfg)[1]
     rnd = next_round(cfg, task, stored, known, workers)
     st["runs"] = rnd + 1
     fmt.write_json_atomic(writer.root / STATE_FILE, state, seal=True)  # before any episode: a resumed run never reuses seeds
     seeds = [round_seed(int(cfg.seed), task_index(task), cfg.setting, rnd, w) for w in range(workers)]
-    sensor = SensorConfig.from_dict(cfg.sensor)
-    env_fns = [
-        functools.partial(make_env, task, cfg.setting, render=True, image_size=int(cfg.image_size), seed=s,
-                          expert_labels=True, sensor=sensor, setting_params=params)
-        for s in seeds
-    ]
-    collector = make_collector(env_fns, int(cfg.frames_per_batch))
-    cutter = TrajectoryCutter(VIEWS)
     max_attempts = int(cfg.max_attempts_factor) * need + 10  # per run, so a resumed run gets a fresh budget
+    collector = expert_collector(cfg, task, params, seeds, max_attempts)
+    cutter = TrajectoryCutter(VIEWS)
     kept, attempts, scores, t0, steps = 0, 0, [], time.time(), 0
     try:
         for batch in collector:
@@ -227,8 +237,11 @@ def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict,
                     f"({st['rejected']} failed in all runs); {have + kept} of {cfg.episodes} episodes stored. "
                     "Raise max_attempts_factor or fix the expert; rerunning resumes"
                 )
+        else:  # a finite collector ran out of frames (its budget outlasts max_attempts, so this is a bug)
+            raise RuntimeError(f"collect: {task}/{cfg.setting}: the collector stopped after {steps} steps with "
+                               f"{have + kept} of {cfg.episodes} episodes stored; rerunning resumes")
     finally:
-        shutdown_collector(collector)
+        collector.shutdown()
     return {**st, "steps_per_s": steps / max(time.time() - t0, 1e-9)}  # the rate is not collection state
 
 
@@ -236,16 +249,16 @@ def _stored(writer: EpisodeWriter) -> list[dict]:
     return [read_episode_json(p) for p in sorted(writer.episodes_dir.glob("ep_*"))]
 
 
-def main(cfg: DictConfig) -> None:
-    from retouch_rl.envs import CONTROL_DT, TASKS
+def main(cfg: DictConfig) -> Path:
+    from retouch_rl.envs import CONTROL_DT
 
     torch.set_num_threads(1)
     tasks = check_config(cfg)  # nothing is written before the whole config passes
-    out = Path(cfg.out)
+    out = dataset_folder(cfg)
     size = int(cfg.image_size)
     state_path = out / STATE_FILE
     state = fmt.read_json(state_path, "collection state") if state_path.exists() else {}
-    writer = EpisodeWriter(out, tasks=TASKS, control_dt=CONTROL_DT, views=VIEWS, image_shape=(size, size, 3), layout=builtin_layout())
+    writer = EpisodeWriter(out, tasks=dataset_tasks(out, tasks), control_dt=CONTROL_DT, views=VIEWS, image_shape=(size, size, 3), layout=builtin_layout())
     total = len(tasks) * int(cfg.episodes)
     done = sum(min(sum(1 for e in _stored(writer) if e["task"] == t and e["setting"] == cfg.setting), int(cfg.episodes)) for t in tasks)
     summary, failures = {}, []
@@ -266,3 +279,4 @@ def main(cfg: DictConfig) -> None:
     print(f"  split {ds.split_id}: {len(ds.split.train)} train / {len(ds.split.test)} test")
     if failures:
         raise RuntimeError("collect: incomplete tasks (rerun to resume): " + " | ".join(failures))
+    return out

@@ -43,7 +43,7 @@ def plot_task(ds: DemoDataset, task: str, episodes: list[int], path: Path, thres
     return path
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     if not cfg.get("dir"):
         raise ValueError("dir: expected a dataset folder, e.g. dir=data/xht_sim")
     ds = DemoDataset(cfg.dir)
@@ -56,5 +56,4 @@ def main(cfg: DictConfig) -> None:
             continue
         pick = sorted(rng.choice(ids, size=min(int(cfg.episodes_per_task), len(ids)), replace=False).tolist())
         written.append(plot_task(ds, task, pick, out / f"{task}_tactile.png", float(cfg.get("threshold", CONTACT_THRESHOLD))))
-    for p in written:
-        print(p)
+    return out

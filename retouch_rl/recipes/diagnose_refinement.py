@@ -144,7 +144,7 @@ def plot(results: dict, path: Path) -> Path:
     return path
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     from retouch_rl.data import DemoDataset
 
     if cfg.checkpoint is None or cfg.dataset is None:
@@ -161,4 +161,5 @@ def main(cfg: DictConfig) -> None:
     for name, body in (("refinement_diagnostic.md", text + "\n"),
                        ("refinement_diagnostic.json", json.dumps({str(k): v for k, v in results.items()}, indent=2))):
         write_text_atomic(out / name, body)
-    print(f"plot: {plot(results, out / 'refinement_diagnostic.png')}")
+    plot(results, out / "refinement_diagnostic.png")
+    return out

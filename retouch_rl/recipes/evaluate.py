@@ -5,13 +5,17 @@ rolls the checkpoint out under the multi-rate schedule on every task and setting
 ``scores.md`` / ``scores.json`` (tasks as columns, mean score in %, macro average, per setting) and
 a few mp4s with the tactile heat-map and the score overlaid. ``policy=expert`` scores the scripted
 closed-loop experts through the same path. Latency is simulated (``latency.*``), so with fixed
-latency a run repeats exactly by seed.
+latency a run repeats exactly by seed. ``collector=multi_sync|multi_async|distributed|ray workers=N``
+runs each task's rollouts on N envs through that TorchRL collector, seeded per worker
+(``retouch_rl.collectors.evaluation``; docs/execution.md).
 """
 from __future__ import annotations
 
+from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from retouch_rl.collectors.builders import resolve_collector
 from retouch_rl.collectors.evaluation import EvalPlan, evaluate, resolve_settings, resolve_tasks
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
@@ -57,14 +61,21 @@ def check_config(cfg: DictConfig) -> None:
     for key, minimum in (("rollouts", 1), ("seed", 0), ("image_size", 16), ("videos", 0)):
         check_int(cfg, key, minimum)
     check_int(cfg, "max_steps", 1, optional=True)
+    collector_choice(cfg)
 
 
-def main(cfg: DictConfig) -> None:
-    from retouch_rl.envs import SETTINGS, TASKS
+def collector_choice(cfg: DictConfig) -> tuple[str, int]:
+    """``collector`` and ``workers`` -> (kind, workers); evaluate's default is ``single`` (``env.rollout``)."""
+    return resolve_collector(str(cfg.get("collector", "single")), cfg.get("workers", "auto"))
+
+
+def main(cfg: DictConfig) -> Path:
+    from retouch_rl.collectors.policy_loading import evaluable_tasks
+    from retouch_rl.envs import SETTINGS
 
     check_config(cfg)
     tasks = resolve_tasks(OmegaConf.to_object(cfg.tasks) if OmegaConf.is_list(cfg.tasks) else str(cfg.tasks),
-                          [t for t in TASKS if t in SETTINGS])
+                          evaluable_tasks(cfg))  # after task_modules; a checkpoint's: its tasks
     settings = OmegaConf.to_object(cfg.settings) if OmegaConf.is_list(cfg.settings) else str(cfg.settings)
     plan = EvalPlan(
         plan=resolve_settings(settings, tasks, SETTINGS), rollouts=int(cfg.rollouts), seed=int(cfg.seed),
@@ -73,8 +84,9 @@ def main(cfg: DictConfig) -> None:
         env_kwargs={"sensor": SensorConfig.from_dict(cfg.sensor)},
         setting_params=setting_params(cfg),
     )
+    plan.collector, plan.workers = collector_choice(cfg)
     make, label = policy_factory(cfg)
     table = evaluate(make, plan, label=label, expert=cfg.policy == "expert",
                      needs_images=cfg.policy != "expert", progress=print)
     print(table.markdown())
-    print(f"saved: {plan.out_dir / 'scores.md'}, {plan.out_dir / 'scores.json'}")
+    return plan.out_dir

@@ -45,7 +45,7 @@ def write_video(frames, out: Path, fps: int) -> dict:
     return info
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     name = f"expert_{cfg.task}_{cfg.setting}_seed{cfg.seed}.mp4"
     out = Path(cfg.out) if cfg.out else resolve_run_dir(cfg, "expert_video") / name
     env = TactileHandEnv(cfg.task, cfg.setting, render=False, image_size=int(cfg.image_size))
@@ -53,4 +53,5 @@ def main(cfg: DictConfig) -> None:
     fps = max(1, round(1.0 / (env.control_dt * every)))
     info = write_video(rollout_frames(env, int(cfg.seed), int(cfg.max_steps), every), out, fps)
     env.close()
-    print(f"wrote {out}: final score {info.get('score', 0.0):.2f} ({info.get('termination') or 'max_steps'})")
+    print(f"final score {info.get('score', 0.0):.2f} ({info.get('termination') or 'max_steps'})")
+    return out

@@ -23,7 +23,7 @@ def check_config(cfg: DictConfig) -> None:
     check_float(cfg, "data_files_size_in_mb", 0.0, low_open=True)
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     from retouch_rl.data import DemoDataset
     from retouch_rl.data.lerobot_format import export_lerobot
 
@@ -31,4 +31,4 @@ def main(cfg: DictConfig) -> None:
     out = export_lerobot(DemoDataset(str(cfg.dir)), str(cfg.out), video=cfg.video,
                          data_files_size_in_mb=float(cfg.data_files_size_in_mb), chunks_size=int(cfg.chunks_size),
                          robot_type=str(cfg.robot_type))
-    print(f"wrote {out}")
+    return out

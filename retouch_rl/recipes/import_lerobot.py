@@ -24,7 +24,7 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"views: expected a list of view names, e.g. views=[front,wrist], got {cfg.views!r}")
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     from retouch_rl.data.lerobot_format import import_lerobot
     from retouch_rl.layout import TactileLayout
 
@@ -32,4 +32,5 @@ def main(cfg: DictConfig) -> None:
     layout = TactileLayout.from_file(str(cfg.layout)) if cfg.layout else None
     views = list(cfg.views) if cfg.views is not None else None
     ds = import_lerobot(str(cfg.src), str(cfg.out), layout=layout, views=views)
-    print(f"wrote {ds.root}: {len(ds)} episodes, {ds.num_steps} steps, tasks {list(ds.meta.tasks)}")
+    print(f"{len(ds)} episodes, {ds.num_steps} steps, tasks {list(ds.meta.tasks)}")
+    return ds.root

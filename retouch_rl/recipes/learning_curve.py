@@ -31,18 +31,21 @@ from retouch_rl.training.snapshots import read_index, snapshot_dir
 
 
 def run_tasks(run: Path) -> list[str]:
-    """The tasks a train run learned: its ``tasks``, else those of its dataset (task-id order)."""
+    """The tasks a train run learned: its ``tasks``, else those of its dataset (the built-in ones
+    in ``TASKS`` order, then the others in the dataset's order)."""
     from retouch_rl.data.dataset import DemoDataset
-    from retouch_rl.envs import TASKS
+    from retouch_rl.envs.task import TASKS, load_task_modules
 
     config = run / "config.yaml"
     if not config.is_file():
         raise ValueError(f"runs: {run} has no config.yaml; expected a `retouch-rl train` run folder")
     cfg = OmegaConf.load(config)
+    load_task_modules(cfg.get("task_modules"), f"{config}: task_modules")  # the run's own tasks, to roll out
     if cfg.get("tasks"):
         return list(cfg.tasks)
-    present = set(DemoDataset(cfg.data.dir).meta.episode_tasks)
-    return [t for t in TASKS if t in present]
+    meta = DemoDataset(cfg.data.dir).meta
+    present = [t for t in meta.tasks if t in set(meta.episode_tasks)]
+    return [t for t in TASKS if t in present] + [t for t in present if t not in TASKS]  # the paper's order first
 
 
 def curve_jobs(cfg: DictConfig) -> list[dict]:
@@ -97,7 +100,7 @@ def markdown(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     jobs = curve_jobs(cfg)
     out = resolve_run_dir(cfg, "learning_curve")
     shared = {"rollouts": int(cfg.rollouts), "seed": int(cfg.seed), "image_size": int(cfg.image_size),
@@ -116,4 +119,4 @@ def main(cfg: DictConfig) -> None:
     write_text_atomic(out / "curve.md", table)
     plot_learning_curve(rows, out / "learning_curve.png")
     print("\n" + table)
-    print(f"saved: {out / 'curve.md'}, {out / 'curve.json'}, {out / 'learning_curve.png'}")
+    return out

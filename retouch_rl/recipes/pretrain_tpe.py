@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -65,11 +66,11 @@ def check_config(cfg: DictConfig) -> None:
     check_backends(cfg.logger)
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     check_config(cfg)
     set_threads(cfg.get("num_threads"))
     ctx = D.init_distributed(cfg.device)
-    run_dir = resolve_run_dir(cfg, "pretrain_tpe")
+    run_dir = resolve_run_dir(cfg, "pretrain_tpe", ctx)
     resume_from = check_run_dir(run_dir, bool(cfg.resume))
     dataset = open_dataset(cfg.data)
     seed_everything(cfg.seed)
@@ -94,6 +95,7 @@ def main(cfg: DictConfig) -> None:
     finally:
         logger.close()
         D.shutdown(ctx, clean=False)
+    return run_dir
 
 
 def identity(loss: TPEPretrainLoss, dataset) -> dict:

@@ -78,7 +78,7 @@ def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
               *([f"model.patch_size={cfg.patch_size}"] if cfg.get("patch_size") else [])]
     return {
         "collect": [f"task={cfg.task}", f"episodes={cfg.episodes}", f"out={demos}", f"image_size={cfg.image_size}",
-                    f"num_workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}",
+                    f"workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}",
                     f"setting_params={params_override(cfg)}"],
         "pretrain_tpe": [f"data.dir={demos}", f"steps={cfg.tpe_steps}", f"out_dir={tpe}",
                          f"ckpt_every={cfg.tpe_steps}", f"eval_every={cfg.tpe_steps}", "log_every=10", *common],
@@ -124,7 +124,7 @@ def evaluate_schedules(cfg: DictConfig, out: Path) -> list[ScoreTable]:
         return [job.result() for job in jobs]
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     import torch
 
     out = resolve_run_dir(cfg, "quickstart")  # out_dir, else the run folder: never the current directory
@@ -145,4 +145,4 @@ def main(cfg: DictConfig) -> None:
     blocking = tables[0].macro("standard")
     print(f"mean score, blocking, {cfg.rollouts} rollouts, seed {cfg.seed}: {blocking:.3f}")
     save_config(cfg, out)
-    print(f"run folder: {out}")
+    return out

@@ -77,7 +77,7 @@ def draw(images: dict, tactile: np.ndarray, title: str, out: Path) -> None:
     plt.close(fig)
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     from omegaconf import OmegaConf
 
     print(params_table(cfg.task, cfg.setting))
@@ -90,4 +90,4 @@ def main(cfg: DictConfig) -> None:
                                      given)
     title = f"{cfg.task} ({cfg.setting}, seed {cfg.seed}) after {cfg.expert_steps} expert steps: score {info['score']:.2f}"
     draw(images, tactile, title, out)
-    print(f"wrote {out}")
+    return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -20,10 +21,11 @@ from retouch_rl.training.runtime import resolve_run_dir
 def plan(cfg: DictConfig) -> list[tuple[str, str]]:
     """``[(task, setting)]`` to audit; ``settings=own`` is each task's own (non-sensor-fault) settings."""
     from retouch_rl.collectors.evaluation import resolve_settings, resolve_tasks
-    from retouch_rl.envs.task import TASKS, task_class
+    from retouch_rl.envs.task import registered_tasks, task_class
 
     listed = OmegaConf.to_object(cfg.tasks) if OmegaConf.is_list(cfg.tasks) else str(cfg.tasks)
-    tasks = resolve_tasks(listed, list(TASKS))
+    # The audit sweeps a force-blind expert: every registered task that declares one.
+    tasks = resolve_tasks(listed, [t for t in registered_tasks() if task_class(t).blind is not None])
     if str(cfg.settings) == "own":
         return [(t, s) for t in tasks for s in task_class(t).settings]
     settings = OmegaConf.to_object(cfg.settings) if OmegaConf.is_list(cfg.settings) else str(cfg.settings)
@@ -52,7 +54,7 @@ def markdown(rows: list[AuditRow], vision: bool = True) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     from retouch_rl.envs.task import task_class
     from retouch_rl.training.logging import progress
 
@@ -75,4 +77,4 @@ def main(cfg: DictConfig) -> None:
     print(table)
     write_text_atomic(out / "touch_audit.md", table)
     write_text_atomic(out / "touch_audit.json", json.dumps([r.to_json(bool(cfg.vision)) for r in rows], indent=2))
-    print(f"saved: {out / 'touch_audit.md'}, {out / 'touch_audit.json'}")
+    return out

@@ -15,6 +15,7 @@ and with ``snapshot_every`` the deployable policy along the way (``snapshots/``,
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -40,12 +41,24 @@ from retouch_rl.training.validation import start_metrics, validation_metrics
 
 
 def make_policy(cfg: DictConfig, dataset) -> ReTouchPolicy:
-    """The policy for ``cfg.model``/``cfg.variant`` with the dataset's layout and statistics."""
-    policy = ReTouchPolicy(PolicyConfig.from_dict(cfg.model, cfg.variant), layout=dataset.layout)
+    """The policy for ``cfg.model``/``cfg.variant`` with the dataset's layout, task list and statistics."""
+    policy = ReTouchPolicy(dataset_policy_config(cfg, dataset), layout=dataset.layout)
     if cfg.tpe_init:
         policy.load_pretrained_tpe(cfg.tpe_init)  # stage-1 weights into both experts' TPE copies
     policy.set_normalization(dataset.stats)  # this dataset's train-split statistics
     return policy
+
+
+def dataset_policy_config(cfg: DictConfig, dataset) -> PolicyConfig:
+    """``cfg.model``/``cfg.variant`` with the task embedding sized by the dataset's task list, whose
+    positions are the task ids the data carries. The names are stored with the policy (and so in
+    its checkpoints and export) unless they are the built-in list, the default of a config without
+    names, which keeps a run from before stored names resumable."""
+    from retouch_rl.envs.task import TASKS
+
+    tasks = tuple(dataset.meta.tasks)
+    return dataclasses.replace(PolicyConfig.from_dict(cfg.model, cfg.variant), num_tasks=len(tasks),
+                               tasks=() if tasks == TASKS else tasks)
 
 
 def param_groups(policy: ReTouchPolicy) -> dict[str, list[torch.nn.Parameter]]:
@@ -79,7 +92,10 @@ def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.dev
 
 def check_config(cfg: DictConfig) -> None:
     """Every field, before anything is read or written (one-line errors naming the field)."""
+    from retouch_rl.envs.task import load_task_modules
+
     PolicyConfig.from_dict(cfg.model, cfg.variant)  # an unknown variant or field fails first
+    load_task_modules(cfg.get("task_modules"))  # a task of your own, for the run's record and its checks
     check_loop_config(cfg)
     check_int(cfg, "freeze_tpe_steps", 0)
     check_int(cfg, "snapshot_every", 0, optional=True)
@@ -88,11 +104,11 @@ def check_config(cfg: DictConfig) -> None:
     check_backends(cfg.logger)
 
 
-def main(cfg: DictConfig) -> None:
+def main(cfg: DictConfig) -> Path:
     check_config(cfg)
     set_threads(cfg.get("num_threads"))
     ctx = D.init_distributed(cfg.device)
-    run_dir = resolve_run_dir(cfg, "train")
+    run_dir = resolve_run_dir(cfg, "train", ctx)
     resume_from = check_run_dir(run_dir, bool(cfg.resume))
     dataset = open_dataset(cfg.data)
     seed_everything(cfg.seed)
@@ -116,6 +132,7 @@ def main(cfg: DictConfig) -> None:
     finally:
         logger.close()
         D.shutdown(ctx, clean=False)
+    return run_dir
 
 
 def identity(policy: ReTouchPolicy, dataset) -> dict:

@@ -15,8 +15,9 @@ def open_dataset(data_cfg: Mapping[str, Any]) -> DemoDataset:
     split = dataset.split
     for part in ("train", "test"):
         if not split.ids(part):
-            raise ValueError(f"{dataset.root}: the {part!r} split is empty ({len(dataset)} episodes); "
-                             "collect more episodes or lower the test fraction")
+            raise ValueError(f"{dataset.root}: the {part!r} split is empty ({len(dataset)} episodes); the split holds "
+                             "out one episode of each task with >= 2, so give every task >= 2 episodes (collect "
+                             "refuses episodes < 2), or change the test fraction")
     if dataset.stats.split_id != dataset.split_id:
         raise ValueError(f"{dataset.root}: statistics were computed for split {dataset.stats.split_id!r}, "
                          f"but the stored split is {dataset.split_id!r}")

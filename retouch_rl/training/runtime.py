@@ -18,8 +18,21 @@ from omegaconf import DictConfig, OmegaConf
 from retouch_rl.atomic import write_text_atomic
 
 
-def resolve_run_dir(cfg: DictConfig, recipe: str) -> Path:
-    """``out_dir`` if set, else Hydra's run folder (``hydra.run.dir``), else ``runs/<recipe>/<time>``."""
+def resolve_run_dir(cfg: DictConfig, recipe: str, ctx=None) -> Path:
+    """``out_dir`` if set, else Hydra's run folder (``hydra.run.dir``), else ``runs/<recipe>/<time>``.
+
+    With a distributed ``ctx`` every rank gets rank 0's folder: the CLI creates no run folder for
+    the other ranks, and their own clocks could name a different one.
+    """
+    own = _own_run_dir(cfg, recipe)
+    if ctx is None or not ctx.distributed:
+        return own
+    from retouch_rl.training.distributed import gather_objects
+
+    return Path(gather_objects(str(own), ctx)[0])
+
+
+def _own_run_dir(cfg: DictConfig, recipe: str) -> Path:
     if cfg.get("out_dir"):
         return Path(cfg.out_dir)
     try:
