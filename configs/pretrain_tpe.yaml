@@ -4,7 +4,7 @@
 defaults:
   - model: small                   # the encoder widths follow model.tpe_preset, so train can load them
   - data: default
-  - pretrain_tpe_loss: three_head  # three_head | single_head (helper A's loss config)
+  - pretrain_tpe_loss: three_head  # three_head | single_head
   - optim: small
   - logger: wandb
   - _self_

@@ -2,9 +2,9 @@
 # Example: retouch-rl train data.dir=data/xht_sim model=small variant=full tpe_init=runs/pretrain_tpe/<run>/encoder.safetensors
 # Sweep:   retouch-rl train -m data.dir=... variant=full,no_tpe,pi0
 defaults:
-  - model: small      # tiny | small | paper (PolicyConfig presets, helper C)
+  - model: small      # tiny | small | paper (PolicyConfig presets)
   - variant: full     # full and every ablation/baseline of SPEC 9
-  - data: default     # data.dir, augmentation, task weights (helper D)
+  - data: default     # data.dir, augmentation, task weights
   - optim: small      # AdamW + warmup + cosine; optim=paper is the paper's 2.5e-5 -> 2.5e-6
   - logger: wandb     # wandb offline + CSV; logger=csv for CSV only
   - _self_

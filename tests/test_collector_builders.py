@@ -87,8 +87,7 @@ def test_distributed_collector_on_loopback_syncs_weights():
     torch.testing.assert_close(last[Keys.CHUNK][:, -1], torch.full((2, HORIZON, 18), 0.3), atol=1e-3, rtol=0)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray is an optional extra (retouch-rl[distributed])")
-def test_ray_collector_on_a_local_cluster():
+def test_ray_collector_on_a_local_cluster():  # Ray comes with the dev extra
     first, *_ = collect("ray", 2, 2, 40)
     assert first.numel() == 40 and (Keys.POLICY, "phase") in first.keys(True)
 
@@ -138,8 +137,6 @@ def test_a_crash_found_while_torchrl_cannot_close_the_others_still_names_the_dea
 @pytest.mark.parametrize("kind", ["distributed", "ray"])
 def test_distributed_and_ray_refuse_the_endless_default_instead_of_yielding_no_batch(kind):
     """TorchRL's distributed and Ray collectors loop while collected < total_frames: -1 gave 0 batches."""
-    if kind == "ray":
-        pytest.importorskip("ray")
     with pytest.raises(ValueError, match=rf"collector.total_frames: kind={kind} needs a finite total_frames") as err:
         CollectorConfig(kind=kind, num_workers=2, frames_per_batch=40)
     assert "\n" not in str(err.value)
@@ -194,3 +191,14 @@ def test_every_step_names_its_worker_so_async_batches_split_by_worker():
     finally:
         c.shutdown()
     assert seen == {0, 1}
+
+
+def test_ray_without_ray_installed_is_a_one_line_error_before_anything_starts(monkeypatch):
+    from retouch_rl.collectors import builders
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "ray" else real(name, *a))
+    with pytest.raises(ValueError, match=r"collector: ray needs Ray.*pip install 'retouch-rl\[distributed\]'"):
+        builders.resolve_collector("ray", 2)
+    with pytest.raises(ValueError, match=r"collector.kind: ray needs Ray"):
+        CollectorConfig(kind="ray", num_workers=2, frames_per_batch=40, total_frames=80)

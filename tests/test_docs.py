@@ -202,12 +202,19 @@ def test_docs_have_no_unfenced_code():
     assert not found, f"indented code blocks are not run by this test; fence them with a language: {found}"
 
 
-@pytest.mark.parametrize("block", BLOCKS, ids=[b.id for b in BLOCKS])
+def test_every_block_names_what_it_is():
+    known = {"python"} | SHELLS | YAML | TOML | TEXT
+    unknown = [f"{b.doc}:{b.line} {b.lang or '(none)'!r}" for b in BLOCKS if b.lang not in known]
+    assert not unknown, f"code blocks without a known language (expected one of {sorted(known)}): {unknown}"
+
+
+RUNNABLE = [b for b in BLOCKS if b.lang not in TEXT]  # text blocks are output samples
+
+
+@pytest.mark.parametrize("block", RUNNABLE, ids=[b.id for b in RUNNABLE])
 def test_doc_block(block: Block, doc_folder):
     cwd = doc_folder(block.doc)
     name = f"block_{block.index:02d}"
-    if block.lang in TEXT:
-        pytest.skip("output sample")
     if block.lang == "python":
         saved = FILE_LINE.match(block.text)
         path = cwd / (saved["name"] if saved else f"{name}.py")
@@ -229,8 +236,7 @@ def test_doc_block(block: Block, doc_folder):
         tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
         assert tomllib.loads(block.text)
     else:
-        pytest.fail(f"{block.doc}:{block.line}: code block language {block.lang or '(none)'!r}: expected one of "
-                    f"python, {', '.join(sorted(SHELLS | YAML | TOML | TEXT))}")
+        pytest.fail(f"{block.doc}:{block.line}: code block language {block.lang or '(none)'!r} (see test_every_block_names_what_it_is)")
 
 
 def test_tiny_command_appends_the_recipe_sizes_after_the_doc_own():

@@ -160,6 +160,18 @@ CASES = [
     ("export-lerobot-existing-out", ["export-lerobot", "dir={world}/demos", "out={world}/demos"], "already exists"),
     ("import-lerobot-missing-src", ["import-lerobot", "src={world}/no_such", "out={world}/new_demos"], "no_such"),
     ("dataset-unknown-file", ["dataset-info", "dir={world}/extra_file", "verify=true"], "pickle.pkl"),
+    ("collect-unknown-collector", ["collect", "task=ButtonPress", "episodes=2", "collector=threads",
+                                   "out={world}/new_demos"], "collector"),
+    ("collect-workers", ["collect", "task=ButtonPress", "episodes=2", "workers=0", "out={world}/new_demos"], "workers"),
+    ("collect-single-two-workers", ["collect", "task=ButtonPress", "episodes=2", "collector=single", "workers=2",
+                                    "out={world}/new_demos"], "collector=single"),
+    ("collect-unused-config-group", ["collect", "model=tiny", "out={world}/new_demos"], "no config group 'model'"),
+    ("collect-missing-task-file", ["collect", "task=GentlePress", "task_modules=[{world}/nothere.py]", "episodes=2",
+                                   "out={world}/new_demos"], "nothere.py"),
+    ("train-missing-task-file", _train("out_dir={world}/fresh", "task_modules=[{world}/nothere.py]"), "nothere.py"),
+    ("evaluate-unknown-collector", ["evaluate", "policy=expert", "tasks=ButtonPress", "collector=threads"],
+     "collector"),
+    ("evaluate-unknown-task", ["evaluate", "policy=expert", "tasks=GentlePress", "rollouts=1"], "GentlePress"),
 ]
 
 

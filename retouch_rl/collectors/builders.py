@@ -1,4 +1,4 @@
-"""Collector builders: the multi-rate policy under TorchRL 0.14's collectors [issue 7 item 4].
+"""Collector builders: the multi-rate policy under TorchRL 0.14's collectors.
 
 ``make_collector(cfg, env_cfg, policy)`` builds one of
 
@@ -23,6 +23,7 @@ the trainer waits on them.
 from __future__ import annotations
 
 import ast
+import importlib.util
 import multiprocessing
 import os
 import re
@@ -95,6 +96,7 @@ class CollectorConfig:
                 f"collector.frames_per_batch: expected >= num_workers ({self.num_workers}), "
                 f"got {self.frames_per_batch}"
             )
+        check_installed(self.kind, "collector.kind")
         if self.kind in FINITE_KINDS and self.total_frames < 1:
             # TorchRL's distributed and Ray collectors loop while collected < total_frames: with -1
             # they yield no batch at all, and say nothing.
@@ -115,6 +117,12 @@ class CollectorConfig:
         return [self.seed + w for w in range(self.num_workers)]
 
 
+def check_installed(kind: str, field: str) -> None:
+    """The Ray collector needs the optional extra: say so before anything starts."""
+    if kind == "ray" and importlib.util.find_spec("ray") is None:
+        raise ValueError(f"{field}: ray needs Ray, which is not installed: pip install 'retouch-rl[distributed]'")
+
+
 def resolve_collector(kind: str, workers: Any) -> tuple[str, int]:
     """A recipe's ``collector`` and ``workers`` -> (TorchRL collector kind, number of workers).
 
@@ -130,6 +138,7 @@ def resolve_collector(kind: str, workers: Any) -> tuple[str, int]:
         raise ValueError(f"workers: expected an integer >= 1 or auto, got {workers!r}")
     if kind == "auto":
         kind = "single" if workers == 1 else "multi_sync"
+    check_installed(kind, "collector")
     if kind == "single" and workers != 1:
         raise ValueError(f"workers: collector=single runs 1 worker in this process, got {workers}; "
                          "use collector=multi_sync (or another kind) for more")
@@ -366,10 +375,6 @@ def make_collector(cfg: CollectorConfig, env_cfg: EnvConfig, policy: Any) -> Wor
                 factories, policy, launcher="mp", backend="gloo", sync=True,
                 tcp_port=cfg.tcp_port or _free_port(), collector_class=Collector, collector_kwargs=own, **common,
             )
-        try:
-            import ray  # noqa: F401
-        except ImportError as err:
-            raise ImportError("collector.kind=ray needs Ray: pip install 'retouch-rl[distributed]'") from err
         from torchrl.collectors.distributed import RayCollector
 
         return RayCollector(

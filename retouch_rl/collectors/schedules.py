@@ -28,7 +28,7 @@ import torch
 from retouch_rl.schema import HORIZON, REFINE_OFFSETS
 
 SCHEDULE_NAMES = ("blocking", "nonblocking", "no_intra_chunk", "fixed_latents")
-# Policy variants (issue 5 item 6) that carry no foresight latents, so "keep the offset-0 latents"
+# Policy variants that carry no foresight latents, so "keep the offset-0 latents"
 # has nothing to keep.
 VARIANTS_WITHOUT_LATENTS = ("no_future_tactile", "pi0", "pi0_tactile", "tactile_vla")
 
