@@ -162,6 +162,11 @@ def _first_line(err: Exception) -> str:
     return " ".join(lines[:2]) if lines else type(err).__name__
 
 
+def _rank() -> int:
+    """This process's torchrun rank (0 outside torchrun)."""
+    return int(os.environ.get("RANK", "0"))
+
+
 def _run_dir_overrides(recipe: str, overrides: list[str]) -> list[str]:
     """Put Hydra's run and sweep folders under ``runs/`` unless the user chose them.
 
@@ -170,7 +175,7 @@ def _run_dir_overrides(recipe: str, overrides: list[str]) -> list[str]:
     no ``.hydra/`` and logs to stdout only, and the recipe takes rank 0's folder
     (``runtime.resolve_run_dir``).
     """
-    if int(os.environ.get("RANK", "0")) > 0:
+    if _rank() > 0:
         return ["hydra.run.dir=.", "hydra.output_subdir=null", "hydra/job_logging=stdout"]
     stamp = "${now:%Y-%m-%d}/${now:%H-%M-%S-%f}"
     extra = []
@@ -193,13 +198,13 @@ def _one_line_value_errors(recipe_main, name: str):
     def run(cfg):
         try:
             wrote = recipe_main(cfg)
-            if wrote is not None and int(os.environ.get("RANK", "0")) == 0:
+            if wrote is not None and _rank() == 0:
                 print(f"retouch-rl {name}: wrote {wrote}")
             return wrote
         except (ValueError, FileNotFoundError, FileExistsError) as err:
             if os.environ.get("HYDRA_FULL_ERROR") == "1":
                 raise
-            if int(os.environ.get("RANK", "0")) == 0:  # the other torchrun ranks meet the same input
+            if _rank() == 0:  # the other torchrun ranks meet the same input
                 print(f"retouch-rl {name}: {' '.join(str(err).split())}", file=sys.stderr)
             raise SystemExit(EXIT_USAGE) from None
 

@@ -19,6 +19,7 @@ A policy numbers tasks by its ``cfg.task_names`` (the task list of the data it w
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Sequence
 
 from retouch_rl.integrity import load_state_checked
 from retouch_rl.modules.configuration import PolicyConfig
@@ -88,18 +89,19 @@ def policy_task_names(path: str | Path) -> tuple[str, ...]:
     return load_policy(path).cfg.task_names
 
 
-def evaluable_tasks(cfg) -> list[str]:
+def evaluable_tasks(cfg, trained: Sequence[str] | None = None) -> list[str]:
     """The registered tasks a recipe may roll ``cfg``'s policy out on, after importing
     ``cfg.task_modules``: every one for ``policy=expert`` (or before a checkpoint is named), else
-    those the checkpoint was trained on. Asking by name for a task it was not trained on is a
-    one-line ``ValueError`` naming the checkpoint and its tasks."""
+    those the checkpoint was trained on (``trained``, when the caller has loaded it already).
+    Asking by name for a task it was not trained on is a one-line ``ValueError`` naming the
+    checkpoint and its tasks."""
     from retouch_rl.envs.task import load_task_modules, registered_tasks
 
     load_task_modules(cfg.get("task_modules"))
     valid = list(registered_tasks())
     if cfg.get("policy", "retouch") == "expert" or cfg.get("checkpoint") is None:
         return valid
-    trained = policy_task_names(cfg.checkpoint)
+    trained = policy_task_names(cfg.checkpoint) if trained is None else trained
     asked = cfg.tasks if not isinstance(cfg.tasks, str) else [t.strip() for t in cfg.tasks.split(",")]
     untrained = [t for t in asked if t in valid and t not in trained]
     if untrained:

@@ -35,11 +35,12 @@ def latency_config(node: DictConfig) -> LatencyConfig:
 
 
 def policy_factory(cfg: DictConfig):
-    """A function building a fresh policy module per (task, setting), and the table label."""
+    """A function building a fresh policy module per (task, setting), the table label, and the
+    policy's task list (None for the experts)."""
     if cfg.policy == "expert":
         from retouch_rl.envs import expert_policy
 
-        return expert_policy, "expert"
+        return expert_policy, "expert", None
     if cfg.checkpoint is None:
         raise ValueError("checkpoint: required with policy=retouch, e.g. checkpoint=runs/train/<run>/policy.safetensors")
     make_schedule(str(cfg.schedule), cfg.offsets)  # a bad schedule fails before anything loads
@@ -51,7 +52,7 @@ def policy_factory(cfg: DictConfig):
         return MultiRatePolicy(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed))
 
     make()  # validates variant vs schedule now, with a clear error
-    return make, f"{model.cfg.variant}-{cfg.schedule}"
+    return make, f"{model.cfg.variant}-{cfg.schedule}", model.cfg.task_names
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -74,8 +75,9 @@ def main(cfg: DictConfig) -> Path:
     from retouch_rl.envs import SETTINGS
 
     check_config(cfg)
+    make, label, trained = policy_factory(cfg)  # the checkpoint is loaded (and verified) once, here
     tasks = resolve_tasks(OmegaConf.to_object(cfg.tasks) if OmegaConf.is_list(cfg.tasks) else str(cfg.tasks),
-                          evaluable_tasks(cfg))  # after task_modules; a checkpoint's: its tasks
+                          evaluable_tasks(cfg, trained))  # after task_modules; a checkpoint's: its tasks
     settings = OmegaConf.to_object(cfg.settings) if OmegaConf.is_list(cfg.settings) else str(cfg.settings)
     plan = EvalPlan(
         plan=resolve_settings(settings, tasks, SETTINGS), rollouts=int(cfg.rollouts), seed=int(cfg.seed),
@@ -85,7 +87,6 @@ def main(cfg: DictConfig) -> Path:
         setting_params=setting_params(cfg),
     )
     plan.collector, plan.workers = collector_choice(cfg)
-    make, label = policy_factory(cfg)
     table = evaluate(make, plan, label=label, expert=cfg.policy == "expert",
                      needs_images=cfg.policy != "expert", progress=print)
     print(table.markdown())
