@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from retouch_rl.envs.expert_utils import POINT, hand_palm_down, reach, rotate_toward, step_toward
+from retouch_rl.envs.expert_utils import POINT, hand_and_pad, hand_palm_down, reach, rotate_toward, step_toward
 from retouch_rl.envs.params import Param, draw
 from retouch_rl.envs.spec_utils import WORLD_CONAFFINITY, WORLD_CONTYPE, set_contact
 from retouch_rl.envs.tactile import PAD_RADIUS
@@ -63,15 +63,9 @@ class GentlePress(Task):
         set_contact(geom, cfg, contype=WORLD_CONTYPE, conaffinity=WORLD_CONAFFINITY | 2 | 4, condim=4)
 
     def bind(self, sim):
-        m = sim.model
         self.body, self.geom = sim.body_id("gentle_pad"), sim.geom_id("gentle_pad")
         self.pad_site = sim.site_id("index_pad_frame")
-        hand = m.body("hand").id
-        self.hand_geoms = np.isin(m.geom_bodyid, [b for b in sim._robot_bodies() if b >= hand])
-        # The straight finger's pad centre in the hand frame: the point the expert steers.
-        k = mujoco.MjData(m)
-        mujoco.mj_kinematics(m, k)
-        self.pad_local = k.xmat[hand].reshape(3, 3).T @ (k.site_xpos[self.pad_site] - k.xpos[hand])
+        self.hand_geoms, self.pad_local = hand_and_pad(sim, self.pad_site)  # the point the expert steers
 
     def reset(self, sim, rng):
         super().reset(sim, rng)

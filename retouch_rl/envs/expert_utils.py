@@ -6,6 +6,7 @@ toward that phase's goal. ``reach`` turns a Cartesian goal for any site into 18 
 """
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from retouch_rl.envs.robot import ARM_JOINTS, HAND_JOINTS
@@ -101,3 +102,18 @@ def rotate_toward(current: np.ndarray, goal: np.ndarray, max_angle: float) -> np
     m = np.zeros(9)
     mujoco.mju_quat2Mat(m, q / np.linalg.norm(q))
     return m.reshape(3, 3)
+
+
+def hand_and_pad(sim, pad_site: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(hand_geoms, pad_local)``: a mask of the hand's geoms (for ``sim.contact_force``) and
+    where ``pad_site`` sits in the hand frame at the home posture.
+
+    A pressing expert steers this point of the *unflexed* finger, rigid in the hand, while the real
+    finger flexes to press.
+    """
+    m = sim.model
+    hand = m.body("hand").id
+    hand_geoms = np.isin(m.geom_bodyid, [b for b in sim._robot_bodies() if b >= hand])
+    k = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, k)
+    return hand_geoms, k.xmat[hand].reshape(3, 3).T @ (k.site_xpos[pad_site] - k.xpos[hand])

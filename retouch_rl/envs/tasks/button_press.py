@@ -68,7 +68,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from retouch_rl.envs.expert_utils import POINT, hand_palm_down, reach, rotate_toward, step_toward
+from retouch_rl.envs.expert_utils import POINT, hand_and_pad, hand_palm_down, reach, rotate_toward, step_toward
 from retouch_rl.envs.params import Param, draw
 from retouch_rl.envs.robot import JOINTS
 from retouch_rl.envs.spec_utils import WORLD_CONAFFINITY, WORLD_CONTYPE, set_contact
@@ -180,13 +180,7 @@ class ButtonPress(Task):
         self.dof = int(m.jnt_dofadr[self.joint])
         self.lamp = int(m.geom_matid[sim.geom_id("button_lamp")])
         self.pad_site = sim.site_id("index_pad_frame")  # at the pad sphere's centre
-        hand = m.body("hand").id
-        self.hand_geom = np.isin(m.geom_bodyid, [b for b in sim._robot_bodies() if b >= hand])
-        # Where the straight finger's pad centre sits in the hand frame: the expert steers this point
-        # of the *unflexed* finger, rigid in the hand, while the real finger flexes to press.
-        k = mujoco.MjData(m)
-        mujoco.mj_kinematics(m, k)
-        self._pad_local = k.xmat[hand].reshape(3, 3).T @ (k.site_xpos[self.pad_site] - k.xpos[hand])
+        self.hand_geom, self._pad_local = hand_and_pad(sim, self.pad_site)
 
     def reset(self, sim, rng):
         super().reset(sim, rng)
