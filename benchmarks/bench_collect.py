@@ -15,8 +15,8 @@ import time
 
 import torch
 
-from retouch_rl.data.format import step_fields
 from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, make_collector
+from retouch_rl.data.format import step_fields
 from retouch_rl.recipes.collect import round_seed
 from retouch_rl.schema import VIEWS
 

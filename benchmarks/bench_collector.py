@@ -14,6 +14,8 @@ Prints three tables:
 2. with ``--workers``: frames/s with 2 workers (``MultiSyncCollector``) vs 1 (``Collector``);
 3. the full model's sim-time cost per 16-step chunk under each schedule, with the paper's fixed
    latency and with the ``small`` preset's measured latency on this machine.
+   Then the execution baselines' (``--stream-costs`` alone): calls and held steps per 16 executed
+   actions, tiny preset, paper latency.
 
 ``--baseline <git ref>`` exports that ref's ``retouch_rl`` package (``git archive``, the checkout
 is left alone) into a temporary folder and runs table 1 of this same script against it in a
@@ -31,19 +33,18 @@ import sys
 import time
 
 import torch
+from baseline import alternate, package_path
 from torchrl.collectors import Collector
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import TensorDictPrimer, TransformedEnv
 
-from baseline import alternate, package_path
 from retouch_rl.collectors.builders import CollectorConfig, EnvConfig, make_collector
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
-from retouch_rl.collectors.schedules import SCHEDULE_NAMES
+from retouch_rl.collectors.schedules import CHUNK_SCHEDULES, STREAM_SCHEDULES
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.schema import HORIZON, VIEWS, Keys
-
 
 
 def blank_views(size: int) -> TensorDictPrimer:
@@ -197,7 +198,7 @@ def workers_scaling(task: str, frames: int) -> None:
 def chunk_cost(task: str, preset: str, latency: LatencyConfig, chunks: int = 3) -> dict[str, float]:
     """Per schedule: mean control steps per complete chunk (16 executed + held), from episode start."""
     out = {}
-    for schedule in SCHEDULE_NAMES:
+    for schedule in CHUNK_SCHEDULES:
         policy = make_policy(preset, schedule, latency)
         env = make_unrendered_env(task, policy, policy.policy.cfg.image_size)
         td, costs, steps, prev = env.reset(), [], 0, 0
@@ -222,10 +223,53 @@ def schedule_costs(task: str) -> None:
     measured = chunk_cost(task, "small", LatencyConfig(mode="measured"))
     print("\n| schedule | steps/chunk (paper latency) | sim ms/chunk | steps/chunk (small, measured) | sim ms/chunk |")
     print("|---|---|---|---|---|")
-    for s in SCHEDULE_NAMES:
+    for s in CHUNK_SCHEDULES:
         a, b = paper[s], measured[s]
         print(f"| {s} | {a:.1f} | {a * dt_ms:.0f} | {b:.1f} | {b * dt_ms:.0f} |")
     print(f"(a chunk executes {HORIZON} actions = {HORIZON * dt_ms:.0f} ms; the rest is held while inference runs)")
+    stream_costs(task, "tiny", LatencyConfig.preset("paper"))
+
+
+def stream_cost(task: str, preset: str, latency: LatencyConfig, schedule: str, steps: int = 160) -> dict[str, float]:
+    """An execution baseline's sim-time cost in one run of ``steps`` env steps: calls and held steps
+    per 16 executed actions once an episode's first chunk has landed, and the steps held before it.
+    The untrained policy's targets are kept near the start pose (its statistics), so that a
+    protective stop does not cut the episode short; a reset would start a new count."""
+    policy = make_policy(preset, schedule, latency)
+    env = make_unrendered_env(task, policy, policy.policy.cfg.image_size)
+    td, started = env.reset(), False
+    home = td[Keys.PROPRIO]
+    policy.policy.set_normalization({"action_mean": home, "action_std": torch.full_like(home, 0.05),
+                                     "proprio_mean": home, "proprio_std": torch.ones_like(home)})
+    calls = held = executed = startup = 0
+    prev_calls = prev_held = 0
+    for _ in range(steps):
+        td = policy(td)
+        now_calls, now_held = int(td[Keys.POLICY, "calls"]), int(td[Keys.POLICY, "held"])
+        new_call, hold = now_calls - prev_calls, now_held - prev_held
+        started = started or not hold
+        if started:
+            calls, held, executed = calls + new_call, held + hold, executed + (1 - hold)
+        else:
+            startup += hold
+        prev_calls, prev_held = now_calls, now_held
+        _, td = env.step_and_maybe_reset(td)
+        if int(td[Keys.POLICY, "calls"]) != now_calls:  # the episode reset: a fresh clock
+            prev_calls = prev_held = 0
+            started = False
+    per = HORIZON / max(executed, 1)
+    return {"calls": calls * per, "held": held * per, "startup": startup, "executed": executed, "steps": steps}
+
+
+def stream_costs(task: str, preset: str, latency: LatencyConfig) -> None:
+    dt_ms = 20.0
+    print(f"\n| schedule ({preset}, paper latency) | calls per 16 executed steps | held per 16 | sim ms per 16 | "
+          "held before the first chunk | executed / steps |")
+    print("|---|---|---|---|---|---|")
+    for s in STREAM_SCHEDULES:
+        c = stream_cost(task, preset, latency, s)
+        print(f"| {s} | {c['calls']:.2f} | {c['held']:.2f} | {(HORIZON + c['held']) * dt_ms:.0f} | "
+              f"{c['startup']} | {c['executed']} / {c['steps']} |")
 
 
 def main() -> None:
@@ -237,12 +281,17 @@ def main() -> None:
     parser.add_argument("--workers", action="store_true", help="also time 2 workers vs 1 (see docs/execution.md)")
     parser.add_argument("--skip-loop", action="store_true")
     parser.add_argument("--skip-schedules", action="store_true")
+    parser.add_argument("--stream-costs", action="store_true",
+                        help="only the execution baselines' sim-time cost (tiny preset, paper latency)")
     parser.add_argument("--only-workers", choices=("single", "multi_sync"), help=argparse.SUPPRESS)
     parser.add_argument("--loop-json", action="store_true", help=argparse.SUPPRESS)  # one tree's raw figures
     args = parser.parse_args()
     torch.set_num_threads(1)
     if args.only_workers:
         print(worker_fps(args.only_workers, 1 if args.only_workers == "single" else 2, args.task, args.steps))
+        return
+    if args.stream_costs:
+        stream_costs(args.task, "tiny", LatencyConfig.preset("paper"))
         return
     if args.loop_json:
         fps = collector_vs_loop(args.task, args.steps, args.repeats)

@@ -29,7 +29,6 @@ from retouch_rl.data.synthetic import write_synthetic_dataset
 from retouch_rl.modules.configuration import PolicyConfig
 
 
-
 def recipe_cfg(recipe: str, model: dict, data_dir: Path, out_dir: Path, steps: int, batch_size: int):
     """The recipe's own Hydra config (so a new key never breaks the benchmark), sized for timing:
     no augmentation change, no evaluation, no checkpoint but the final one, no logger."""

@@ -1,5 +1,5 @@
 # retouch-rl collect: scripted-expert demonstrations into a dataset folder (docs/dataset.md).
-# Example: retouch-rl collect task=all episodes=129 out=data/xht_sim   (7 x 129 ~ the paper's 900)
+# Example: retouch-rl collect task=all episodes=129 out_dir=data/xht_sim   (7 x 129 ~ the paper's 900)
 defaults:
   - sensor: default   # the tactile skin's errors; sensor=ideal for the true taxel forces
   - _self_
@@ -8,7 +8,7 @@ task_modules: null    # tasks of your own to import first: a list of .py files o
 episodes: 10          # successful demonstrations wanted per task (>= 2: one is held out for testing); rerunning resumes up to this
 setting: standard     # one of SETTINGS[task]
 setting_params: null  # overrides of the setting's parameters, e.g. {height: 0.06}, or per task {ButtonPress: {x: 0.56}} (retouch-rl show-env lists them)
-out: null             # dataset folder (created; an existing one is resumed); null: demos/ in the run folder
+out_dir: null         # dataset folder (created; an existing one is resumed); null: demos/ in the run folder
 image_size: 96        # camera images, pixels (224 in the paper)
 collector: auto       # auto (single for 1 worker, else multi_sync) | single (in this process) | multi_sync | multi_async | distributed | ray (pip install 'retouch-rl[distributed]')
 workers: auto         # env processes (auto: min(2, cpu count) with collector=auto, 1 for single, 2 for the others); worker w of a run has its own seed (round_seed), so a rerun never replays one

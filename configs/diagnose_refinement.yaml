@@ -1,7 +1,8 @@
 # retouch-rl diagnose-refinement: One-shot vs ReTouch on held-out demos [SPEC 8].
-# Example: retouch-rl diagnose-refinement checkpoint=runs/train/<run>/checkpoints/last.pt dataset=data/demos
+# Example: retouch-rl diagnose-refinement checkpoint=runs/train/<run>/checkpoints/last.pt data.dir=data/demos
 checkpoint: null      # a training checkpoint (the HAE and projector are needed) or its run folder
-dataset: null         # a DemoDataset folder; its held-out split is used
+data:                 # the dataset to read
+  dir: null           # a DemoDataset folder; its held-out split is used
 offsets: [4, 8, 12]   # a subset of the refinement offsets
 stride: 16            # chunk starts every `stride` steps of each held-out episode
 max_chunks: null      # cap on the number of chunks (null: all)

@@ -12,7 +12,8 @@ settings: standard    # one setting or a list [standard,pull]; each task runs th
 rollouts: 20          # per task and setting; with collector=single rollout i is seeded seed + i
 collector: single     # single (env.rollout here, rollout i from seed + i) | multi_sync | multi_async | distributed | ray: the rollouts run on `workers` envs through that TorchRL collector; worker w's env is seeded seed + w once and plays its episodes back to back, worker-major (docs/execution.md)
 workers: auto         # envs of the collector (auto: 1 for single, 2 for the others; multi_sync/multi_async need >= 2)
-schedule: blocking    # blocking | nonblocking | no_intra_chunk | fixed_latents
+schedule: blocking    # blocking | nonblocking | no_intra_chunk | fixed_latents | the execution baselines temporal_ensemble | rtc | async_blend (full passes only; docs/execution.md)
+schedule_options: null  # an execution baseline's options, e.g. {execution_horizon: 6, guidance_beta: 2} (StreamOptions in collectors/schedules.py; null: its defaults)
 offsets: [4, 8, 12]   # refinement offsets within the 16-step chunk
 latency:              # sim-time inference latency
   preset: paper       # paper (52.25 / 19.54 ms) | zero | null to use the fields below

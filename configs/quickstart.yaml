@@ -10,7 +10,7 @@ episodes: 60          # expert demonstrations collected (about 95 steps each)
 image_size: 64        # rendered views, and the policy's input size (the small preset's 96 costs 2.3x per step)
 patch_size: 16        # ViT patch of the image tokens: 16 per 64 px view (the preset's 8: 64 per view, 2x per step); null: the preset's
 collect_workers: 2    # env processes while collecting
-preset: small         # policy size preset (configs/model/<preset>.yaml)
+preset: small         # policy size preset: tiny | small | paper (PolicyConfig presets)
 optim_preset: quickstart  # configs/optim/<name>.yaml
 augment: false        # SPEC 6 augmentation; off for this short run: a random crop or rotation of the
                       # front view moves the button by about its own radius, and 1.4k steps cannot average that out

@@ -22,6 +22,7 @@ from retouch_rl.envs.params import Param, draw
 from retouch_rl.envs.spec_utils import WORLD_CONAFFINITY, WORLD_CONTYPE, set_contact
 from retouch_rl.envs.tactile import PAD_RADIUS
 from retouch_rl.envs.task import Task, register_task
+
 # The pressing pose and finger gain of the built-in ButtonPress expert: the same hand, the same press.
 from retouch_rl.envs.tasks.button_press import HOVER, INDEX, INDEX_MCP, PITCH, PRESS_GAIN, TURN
 

@@ -21,10 +21,10 @@ import functools
 import importlib
 import os
 import sys
+from collections.abc import Sequence
 from importlib import resources
-from typing import Sequence
 
-from retouch_rl.cli_help import recipe_groups, recipe_help
+from retouch_rl.cli_help import is_group, recipe_groups, recipe_help
 
 CONFIG_MODULE = "retouch_rl.configs"
 RECIPE_PACKAGE = "retouch_rl.recipes"
@@ -109,10 +109,9 @@ def _check_groups(config_name: str, overrides: list[str]) -> None:
     """A config group the recipe does not use (``collect model=tiny``) is named, with the ones it does;
     Hydra's own message ("Could not override 'model'. No match in the defaults list") does not say which."""
     used = recipe_groups(CONFIG_MODULE, config_name)
-    package = resources.files(CONFIG_MODULE)
     for text in overrides:
         key = text.split("=", 1)[0].lstrip("+~")
-        if "=" in text and "." not in key and "/" not in key and key not in used and (package / key).is_dir():
+        if "=" in text and "." not in key and "/" not in key and key not in used and is_group(CONFIG_MODULE, key):
             groups = ", ".join(used) or "none"
             raise UsageError(f"bad override {text!r}: {config_name.replace('_', '-')} has no config group {key!r} "
                              f"(its groups: {groups}; see retouch-rl {config_name.replace('_', '-')} --help)")
@@ -159,6 +158,10 @@ def validate(config_name: str, overrides: list[str], multirun: bool = False) -> 
 
 def _first_line(err: Exception) -> str:
     lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if len(lines) > 2 and lines[1].endswith(":"):  # Hydra's "Available options in 'group':", one per line
+        end = lines.index("Config search path:") if "Config search path:" in lines else len(lines)
+        options = lines[2:end]
+        return f"{lines[0]} {lines[1]} {', '.join(options)}"
     return " ".join(lines[:2]) if lines else type(err).__name__
 
 

@@ -3,12 +3,13 @@
 Hydra's ``--help`` prints the composed config without its YAML comments (where every option is
 documented) and lists every config group of the package, including groups the recipe does not
 use. This help prints the recipe's docstring, its YAML file as written, and only the groups in
-its defaults list, each option with the first comment line of its file. Nothing is imported: the
-texts are read from the package's files.
+its defaults list, each option with the first comment line of its file (or, for the groups that
+come from dataclasses, ``model`` and ``variant``, the line the config package keeps for it).
 """
 from __future__ import annotations
 
 import ast
+import importlib
 from importlib import resources
 
 import yaml
@@ -33,7 +34,11 @@ def config_groups(config_text: str) -> dict[str, str]:
 
 
 def group_options(config_module: str, group: str) -> dict[str, str]:
-    """``{option: first comment line of its file}`` for every ``<group>/<option>.yaml``."""
+    """``{option: first comment line of its file}`` for every ``<group>/<option>.yaml``, or the
+    stored group's own lines."""
+    stored = getattr(importlib.import_module(config_module), "STORED_GROUPS", {})
+    if group in stored:
+        return dict(stored[group])
     folder = resources.files(config_module) / group
     options = {}
     for entry in sorted(folder.iterdir(), key=lambda p: p.name):
@@ -42,6 +47,12 @@ def group_options(config_module: str, group: str) -> dict[str, str]:
             comment = first[0].lstrip("# ").strip() if first and first[0].startswith("#") else ""
             options[entry.name.removesuffix(".yaml")] = comment
     return options
+
+
+def is_group(config_module: str, name: str) -> bool:
+    """Whether ``name`` is a config group of the package: a folder, or a stored group."""
+    stored = getattr(importlib.import_module(config_module), "STORED_GROUPS", {})
+    return name in stored or (resources.files(config_module) / name).is_dir()
 
 
 def recipe_groups(config_module: str, config_name: str) -> dict[str, str]:

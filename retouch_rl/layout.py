@@ -132,7 +132,7 @@ class TactileLayout:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TactileLayout":
+    def from_dict(cls, d: dict) -> TactileLayout:
         if not isinstance(d, dict):
             raise ValueError(f"tactile layout: expected a mapping, got {type(d).__name__}")
         required = ("name", "fingers", "grid", "pitch_mm", "patch_maps", "finger_maps")
@@ -155,7 +155,7 @@ class TactileLayout:
         )
 
     @classmethod
-    def from_file(cls, path: str | Path) -> "TactileLayout":
+    def from_file(cls, path: str | Path) -> TactileLayout:
         """Load a layout from ``.yaml``/``.yml`` or ``.json``; every error names the file."""
         path = Path(path)
         try:
@@ -172,7 +172,7 @@ class TactileLayout:
         except ValueError as e:
             raise ValueError(f"{path}: {e}") from None
 
-    def difference(self, other: "TactileLayout") -> str:
+    def difference(self, other: TactileLayout) -> str:
         """What tells two layouts apart, in one line: their names and fingerprints, and the
         fields whose content differs (two layouts may share a name, not their content)."""
         mine, theirs = self.to_dict(), other.to_dict()

@@ -2,12 +2,16 @@
 
 One place defines the keys, so the env, the collector, the dataset, the recipes and the modules
 agree without importing each other. Shapes are per sample; leading batch dims come first, e.g.
-``tactile_window`` is ``(*B, 10, 5, 120, 3)``. See ``docs/data.md`` for the prose version.
+``tactile_window`` is ``(*B, 10, 5, 120, 3)``. The tactile shapes are the built-in five-finger
+hand's; another hand's come from its layout (``tactile_frame``, ``fields_for``). See ``docs/data.md``
+for the prose version.
 """
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Protocol
 
 import torch
 
@@ -27,6 +31,26 @@ REFINE_OFFSETS = (4, 8, 12)
 VIEWS = ("wrist", "front", "side")
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 TACTILE_FRAME = (NUM_FINGERS, TAXELS_PER_FINGER, FORCE_AXES)
+# The smallest std anything is normalized by (dataset statistics, the policy's buffers): a dimension
+# that never moves in the demos (a joint the expert keeps still, an untouched taxel) keeps a finite scale.
+STD_FLOOR = 1e-4  # the built-in hand's; another hand's: tactile_frame(layout)
+
+
+class HandLayout(Protocol):
+    """What the schema needs of a ``TactileLayout`` (``retouch_rl/layout.py``): its counts."""
+
+    @property
+    def num_fingers(self) -> int: ...
+
+    @property
+    def taxels_per_finger(self) -> int: ...
+
+
+def tactile_frame(layout: HandLayout | None = None) -> tuple[int, int, int]:
+    """``(F, N, 3)``: one tactile frame of ``layout``'s hand; ``TACTILE_FRAME`` when ``layout`` is None."""
+    if layout is None:
+        return TACTILE_FRAME
+    return (layout.num_fingers, layout.taxels_per_finger, FORCE_AXES)
 
 
 class Keys:
@@ -52,7 +76,7 @@ class Keys:
     FUTURE_TACTILE = "future_tactile"  # (16, 5, 120, 3) float32, tau[t:t+16]
     OFFSET_TACTILE_WINDOWS = "offset_tactile_windows"  # (3, 10, 5, 120, 3), T_{t+o}, o in 4/8/12
     # Tactile-Patch Encoder outputs (default out keys of its TensorDict wrapper).
-    TACTILE_TOKENS = "tactile_tokens"  # (10, D): 5 pooled-history finger tokens, then 5 current
+    TACTILE_TOKENS = "tactile_tokens"  # (2F, D) = (10, D): 5 pooled-history finger tokens, then 5 current
     FUTURE_TACTILE_TOKENS = "future_tactile_tokens"  # (20, D): 4 segments x 5 fingers, segment-major
     TACTILE_FRAME_TOKENS = "tactile_frame_tokens"  # (5, D): one token per finger of one frame
     # Policy state carried in the rollout TensorDict (collector <-> policy).
@@ -63,6 +87,7 @@ class Keys:
     LATENTS = ("policy", "latents")  # (20, D) float32, the latest refined tactile latents
     CHUNK_STATE = ("policy", "chunk_state")  # (18,) float32, s_k, proprio at the chunk start
     CONTEXT = ("policy", "context")  # sub-TensorDict, the backbone's per-layer K/V cache
+    OFFSET = ("policy", "offset")  # () int64, o of a refine call: its RefinementStep's input, never carried
 
 
 @dataclass(frozen=True)
@@ -91,6 +116,18 @@ FIELDS: dict[str, Field] = {
     "score": Field(Keys.SCORE, (), torch.float32, low=0.0, high=1.0),
     "phase": Field(Keys.PHASE, (), torch.int64, low=0, high=HORIZON - 1, finite=False),
 }
+
+
+TACTILE_FIELDS = ("tactile", "tactile_window", "future_tactile", "offset_tactile_windows")  # shapes end in a frame
+
+
+def fields_for(layout: HandLayout | None = None) -> dict[str, Field]:
+    """``FIELDS`` with the tactile shapes of ``layout``'s hand (``FIELDS`` itself when None)."""
+    if layout is None:
+        return FIELDS
+    frame = tactile_frame(layout)
+    return {name: dataclasses.replace(f, shape=f.shape[:-3] + frame) if name in TACTILE_FIELDS else f
+            for name, f in FIELDS.items()}
 
 
 def _fmt(shape: Sequence[int]) -> str:
@@ -135,9 +172,10 @@ def check_tensor(
     return x
 
 
-def check_field(field: str, x: torch.Tensor, *, batch_dims: int | None = None) -> torch.Tensor:
-    """Validate ``x`` against the schema entry ``FIELDS[field]``."""
-    f = FIELDS[field]
+def check_field(field: str, x: torch.Tensor, *, batch_dims: int | None = None,
+                layout: HandLayout | None = None) -> torch.Tensor:
+    """Validate ``x`` against the schema entry ``FIELDS[field]``, with ``layout``'s tactile shapes when given."""
+    f = fields_for(layout)[field]
     return check_tensor(
         field, x, f.shape, batch_dims=batch_dims, dtype=f.dtype, finite=f.finite, low=f.low, high=f.high
     )

@@ -10,7 +10,11 @@ import torch
 
 from retouch_rl.layout import builtin_layout
 from retouch_rl.training.checkpoint import (
-    CheckpointMismatchError, capture_rng, load_checkpoint, restore_rng, save_checkpoint,
+    CheckpointMismatchError,
+    capture_rng,
+    load_checkpoint,
+    restore_rng,
+    save_checkpoint,
 )
 
 IDENTITY = {"model_config": {"dim": 64, "layers": [2, 2]}, "layout": builtin_layout().fingerprint(), "split_id": "s1"}

@@ -175,6 +175,6 @@ def test_a_recipe_prints_the_folder_it_wrote_last(capsys, in_tmp):
     from retouch_rl.data.synthetic import write_synthetic_dataset
 
     write_synthetic_dataset(in_tmp / "demos", num_episodes=4, min_length=10, max_length=12, image_size=16)
-    assert main(["dataset-plot", "dir=demos", "out=plots", "episodes_per_task=1"]) == 0
+    assert main(["dataset-plot", "data.dir=demos", "out_dir=plots", "episodes_per_task=1"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1] == "retouch-rl dataset-plot: wrote plots" and list((in_tmp / "plots").glob("*_tactile.png"))

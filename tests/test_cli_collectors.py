@@ -86,7 +86,7 @@ def test_evaluate_refuses_a_bad_collector_before_loading_or_writing(tmp_path, ov
 @pytest.mark.slow
 def test_cli_collect_on_two_multisync_workers_then_evaluate_on_ray(tmp_path):
     collect = subprocess.run([CLI, "collect", "task=ButtonPress", "episodes=2", "collector=multi_sync", "workers=2",
-                              "image_size=32", "frames_per_batch=40", "progress=false", f"out={tmp_path / 'demos'}"],
+                              "image_size=32", "frames_per_batch=40", "progress=false", f"out_dir={tmp_path / 'demos'}"],
                              capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert collect.returncode == 0, collect.stderr[-2000:]
     assert "2 episodes" in collect.stdout

@@ -8,6 +8,7 @@ import sys
 import zipfile
 from pathlib import Path
 
+import retouch_rl
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -16,7 +17,8 @@ COMPOSE = (
     "from hydra import compose, initialize_config_module\n"
     "with initialize_config_module('retouch_rl.configs', version_base='1.3'):\n"
     "    cfg = compose('layout_info', overrides=['+pretrain_tpe_loss=single_head'])\n"
-    "print(cfg.layout, cfg.pretrain_tpe_loss.heads, retouch_rl.__file__)\n"
+    "    train = compose('train', overrides=['model=paper', 'variant=pi0'])\n"  # the groups kept in ConfigStore
+    "print(cfg.layout, cfg.pretrain_tpe_loss.heads, train.model.num_layers, train.variant.name, retouch_rl.__file__)\n"
 )
 
 
@@ -53,6 +55,8 @@ def test_every_config_ships_in_the_wheel_and_composes_from_it(tmp_path):
     assert build.returncode == 0, build.stderr
     (wheel,) = (tmp_path / "dist").glob("retouch_rl-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
+    metadata = zipfile.ZipFile(wheel).read(f"retouch_rl-{retouch_rl.__version__}.dist-info/METADATA").decode()
+    assert f"\nVersion: {retouch_rl.__version__}\n" in metadata  # one source: retouch_rl.__version__
     configs = {p.relative_to(ROOT / "configs").as_posix() for p in (ROOT / "configs").rglob("*.yaml")}
     assert configs and {f"retouch_rl/configs/{c}" for c in configs} <= names
 
@@ -61,6 +65,6 @@ def test_every_config_ships_in_the_wheel_and_composes_from_it(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(site)}
     result = run_python(COMPOSE, cwd=tmp_path, env=env)
     assert result.returncode == 0, result.stderr
-    layout, heads, package_file = result.stdout.split()
-    assert (layout, heads) == ("retouch_sim_hand", "single_head")
+    layout, heads, layers, variant, package_file = result.stdout.split()
+    assert (layout, heads, layers, variant) == ("retouch_sim_hand", "single_head", "18", "pi0")
     assert Path(package_file).is_relative_to(site)  # the wheel's copy, not the checkout

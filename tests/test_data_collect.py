@@ -18,7 +18,7 @@ TASK = "ButtonPress"  # the quickest expert
 
 
 def collect_cfg(out, episodes, **kw):
-    over = [f"task={TASK}", f"episodes={episodes}", f"out={out}", "image_size=32", "workers=1", "frames_per_batch=64", "progress=false"]
+    over = [f"task={TASK}", f"episodes={episodes}", f"out_dir={out}", "image_size=32", "workers=1", "frames_per_batch=64", "progress=false"]
     over += [f"{k}={v}" for k, v in kw.items()]
     with initialize_config_dir(config_dir=CONFIGS, version_base="1.3"):
         return compose("collect", overrides=over)
@@ -32,7 +32,7 @@ def run_collect(out, episodes, **kw):
 
 @pytest.fixture(scope="module")
 def collected(tmp_path_factory):
-    """Two episodes through the console script's path, without ``out``: the dataset is ``demos/``
+    """Two episodes through the console script's path, without ``out_dir``: the dataset is ``demos/``
     in the run folder, and nothing lands in the current directory."""
     from retouch_rl.cli import main
 
@@ -255,11 +255,10 @@ def test_two_workers_collect_through_multisync(tmp_path):
 def test_other_collectors_collect_with_each_episode_seeded_by_its_own_worker(tmp_path, kind):
     """multi_async yields one worker's batch at a time, distributed rows with its own trajectory ids:
     the worker entry on every step still names the worker, so the stored seed is that worker's."""
-    from retouch_rl.recipes import collect
-
     import numpy as np
 
     from retouch_rl.envs import make_env
+    from retouch_rl.recipes import collect
 
     collect.main(collect_cfg(tmp_path / "d", 3, collector=kind, workers=2, frames_per_batch=40))
     ds = DemoDataset(tmp_path / "d")

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -62,7 +63,7 @@ def test_the_planted_pickle_would_run_through_tensordict(tmp_path):
     ds = small(tmp_path / "d", 3)
     marker = tmp_path / "RAN"
     plant_pickle(ds.episodes[0].path, marker)
-    with pytest.warns(FutureWarning), pytest.raises(Exception):  # the payload's return value is no list
+    with pytest.warns(FutureWarning), pytest.raises(Exception):  # noqa: B017  the payload's return value is no list; which error depends on TensorDict
         TensorDict.load_memmap(ds.episodes[0].path)
     assert marker.exists()
 
@@ -99,7 +100,7 @@ def test_dataset_info_verify_names_an_unknown_file(tmp_path):
     ds = small(tmp_path / "d", 3)
     (ds.episodes[1].path / "images" / "stray.bin").write_bytes(b"x")
     with initialize_config_dir(config_dir=str(CONFIGS), version_base="1.3"):
-        cfg = compose("dataset_info", overrides=[f"dir={ds.root}", "verify=true"])
+        cfg = compose("dataset_info", overrides=[f"data.dir={ds.root}", "verify=true"])
     with pytest.raises(ValueError, match=r"ep_000001/images/stray.bin: unknown file in episode folder"):
         dataset_info.main(cfg)
 
@@ -243,6 +244,44 @@ def test_png_decoder_names_any_damage():
     for bad in (png[:30], png[:20] + bytes([png[20] ^ 0xFF]) + png[21:], b"\x89PNG\r\n\x1a\n" + b"\xff" * 12, None):
         with pytest.raises(ValueError, match="img.png: "):
             decode_png(bad, "img.png")
+
+
+def _png(chunks: list[tuple[bytes, bytes]]) -> bytes:
+    """PNG bytes from (type, body) chunks, each with a correct crc32."""
+    out = b"\x89PNG\r\n\x1a\n"
+    for kind, body in chunks:
+        out += len(body).to_bytes(4, "big") + kind + body + zlib.crc32(kind + body).to_bytes(4, "big")
+    return out
+
+
+def _ihdr(w: int, h: int, depth: int, colour: int) -> bytes:
+    return w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([depth, colour, 0, 0, 0])
+
+
+def test_png_decoder_names_a_stream_with_good_checksums_that_does_not_inflate():
+    bad = _png([(b"IHDR", _ihdr(5, 6, 8, 2)), (b"IDAT", b"\x78\x01not deflate at all"), (b"IEND", b"")])
+    with pytest.raises(ValueError, match=r"img.png: corrupt PNG \(") as err:
+        decode_png(bad, "img.png")
+    assert "\n" not in str(err.value)
+
+
+def test_png_decoder_refuses_16_bit_rgb_instead_of_reading_8_bits_of_it():
+    rows = b"".join(b"\x00" + bytes(range(5 * 6)) for _ in range(6))  # filter 0, 5 px x 3 x 2 bytes
+    png16 = _png([(b"IHDR", _ihdr(5, 6, 16, 2)), (b"IDAT", zlib.compress(rows)), (b"IEND", b"")])
+    with pytest.raises(ValueError, match="img.png: unsupported PNG \\(bit depth 16\\)"):
+        decode_png(png16, "img.png")
+
+
+def test_png_decoder_reads_gray_and_rgba_as_rgb_it_may_edit():
+    rgb = np.random.default_rng(1).integers(0, 256, (7, 4, 3), dtype=np.uint8)
+    gray = rgb[:, :, 0]
+    rgba = np.concatenate([rgb, np.full((7, 4, 1), 9, np.uint8)], axis=2)
+    for src, want in ((gray, np.repeat(gray[:, :, None], 3, axis=2)), (rgba, rgb)):
+        rows = b"".join(b"\x00" + r.tobytes() for r in src)
+        colour = 0 if src.ndim == 2 else 6
+        out = decode_png(_png([(b"IHDR", _ihdr(4, 7, 8, colour)), (b"IDAT", zlib.compress(rows)), (b"IEND", b"")]))
+        assert out.shape == (7, 4, 3) and (out == want).all()
+        out[0, 0] = 0  # callers may edit a decoded image in place
 
 
 def test_a_failed_import_leaves_nothing_that_opens_as_a_dataset(exported, tmp_path):

@@ -1,4 +1,5 @@
-"""LeRobot v3 interchange: the export follows the v3 layout and round-trips into an identical dataset."""
+"""LeRobot v3 interchange: the export follows the v3 layout, round-trips into an identical dataset, reads
+back through TorchRL's ``LeRobotExperienceReplay`` and carries LeRobot's statistics."""
 import json
 
 import numpy as np
@@ -125,3 +126,89 @@ def test_a_recording_without_retouch_metadata_imports_with_defaults(exported, tm
     assert all(e.success and e.setting == "standard" for e in back.episodes)
     assert (np.asarray(back.arrays(2)["tactile"]) == np.asarray(ds.arrays(2)["tactile"])).all()
     assert len(back.split.train) + len(back.split.test) == len(ds)
+
+
+def _frame_columns(out) -> dict[str, np.ndarray]:
+    """Every frame of the export's data files, sorted by ``index``, as ``(N, *shape)`` arrays: read the
+    way TorchRL's LeRobot snapshot reader reads them (all ``data/*.parquet``, then the rows by index)."""
+    import pyarrow as pa
+
+    table = pa.concat_tables([pq.read_table(f) for f in sorted((out / "data").rglob("*.parquet"))]).sort_by("index")
+    info = json.loads((out / "meta" / "info.json").read_text())
+    cols = {}
+    for name, feat in info["features"].items():
+        if feat["dtype"] in ("image", "video"):
+            continue
+        dims = [] if feat["shape"] == [1] else feat["shape"]  # a scalar is a plain column, an array nested lists
+        arr = table[name].combine_chunks()
+        for _ in dims:
+            arr = arr.flatten()
+        cols[name] = arr.to_numpy().reshape(table.num_rows, *dims)
+    return cols
+
+
+def test_torchrl_lerobot_replay_reads_the_export(exported):
+    import torch
+    from torchrl.data.datasets import LeRobotExperienceReplay
+
+    ds, out = exported
+    cols = _frame_columns(out)
+    tasks = {r["task_index"]: r["__index_level_0__"] for r in pq.read_table(out / "meta" / "tasks.parquet").to_pylist()}
+    columns = {k: torch.from_numpy(np.array(v)) for k, v in cols.items()}
+    columns["task"] = [tasks[int(i)] for i in cols["task_index"]]  # TorchRL joins task_index to the task table
+    columns["observation.images.front"] = torch.stack([
+        torch.from_numpy(decode_png(r["bytes"]))
+        for f in sorted((out / "data").rglob("*.parquet")) for r in pq.read_table(f)["observation.images.front"].to_pylist()
+    ])
+    rb = LeRobotExperienceReplay.from_columns(columns, slice_len=3, batch_size=12)
+    data = rb[:]
+    assert len(rb) == ds.num_steps
+    want = {k: np.concatenate([np.asarray(ds.arrays(e)[k]) for e in range(len(ds))]) for k in ("proprio", "action", "tactile", "images/front")}
+    assert (data["episode"].numpy() == np.repeat(np.arange(len(ds)), ds.meta.episode_lengths)).all()
+    assert (data["frame"].numpy() == np.concatenate([np.arange(n) for n in ds.meta.episode_lengths])).all()
+    assert (data["observation", "state"].numpy() == want["proprio"]).all()
+    assert (data["action"].numpy() == want["action"]).all()
+    assert (data["observation", "tactile"].numpy() == want["tactile"]).all()
+    assert (data["observation", "image", "front"].numpy() == want["images/front"]).all()
+    texts = [ds.meta.instruction(ds.episodes[e].task) for e in np.repeat(np.arange(len(ds)), ds.meta.episode_lengths)]
+    assert data.get("language_instruction").tolist() == texts
+    # TorchRL's SliceSampler cuts slices of 3 consecutive frames of one episode out of the export
+    batch = rb.sample().reshape(4, 3)
+    assert (batch["episode"] == batch["episode"][:, :1]).all()
+    assert (batch["frame"].diff(dim=1) == 1).all()
+
+
+def test_stats_are_lerobots_and_match_numpy_on_the_exported_columns(exported, monkeypatch):
+    from retouch_rl.data import lerobot_format
+
+    ds, out = exported
+    cols = _frame_columns(out)
+    stats = json.loads((out / "meta" / "stats.json").read_text())
+    names = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+    quantiles = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+
+    def direct(x: np.ndarray) -> dict:
+        x = x.astype(np.float64)
+        return {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": [len(x)],
+                **{k: np.quantile(x, q, axis=0) for k, q in quantiles.items()}}
+
+    features = ("observation.state", "observation.tactile", "action")
+    assert set(stats) == set(features)
+    for feature in features:
+        assert set(stats[feature]) == names
+        for k, v in direct(cols[feature]).items():
+            assert np.allclose(stats[feature][k], v, rtol=1e-9, atol=1e-9), (feature, k)
+    assert not np.allclose(stats["action"]["q10"], stats["action"]["q90"])  # real spread, not a constant
+    # the dataset-wide quantiles in column blocks (a big dataset's tactile frames) are the same numbers
+    monkeypatch.setattr(lerobot_format, "_QUANTILE_BLOCK_BYTES", 8 * ds.num_steps * 7)
+    blocked = lerobot_format.dataset_stats(ds, "tactile")
+    for k in names:
+        assert np.allclose(blocked[k], stats["observation.tactile"][k], rtol=1e-9, atol=1e-9), k
+    # per episode: LeRobot v3's stats/<feature>/<stat> columns of meta/episodes
+    rows = read_lerobot_episodes(out)
+    for row in rows:
+        frames = cols["episode_index"] == row["episode_index"]
+        assert frames.sum() == row["length"]
+        for feature in features:
+            for k, v in direct(cols[feature][frames]).items():
+                assert np.allclose(row[f"stats/{feature}/{k}"], v, rtol=1e-9, atol=1e-9), (row["episode_index"], feature, k)

@@ -26,7 +26,7 @@ def root(tmp_path_factory):
 
 
 def test_dataset_info_reports_counts_split_and_statistics(root, capsys):
-    dataset_info.main(cfg("dataset_info", dir=root, verify=True))
+    dataset_info.main(cfg("dataset_info", **{"data.dir": root, "verify": True}))
     out = capsys.readouterr().out
     assert "episodes     6, steps" in out and "bytes/step" in out
     assert "train 3 / test 3" in out
@@ -37,12 +37,12 @@ def test_dataset_info_reports_counts_split_and_statistics(root, capsys):
 
 
 def test_dataset_info_without_a_folder_is_a_clear_error():
-    with pytest.raises(ValueError, match="dir: expected a dataset folder"):
+    with pytest.raises(ValueError, match="data.dir: no dataset given"):
         dataset_info.main(cfg("dataset_info"))
 
 
 def test_dataset_plot_writes_one_png_per_task(root, tmp_path):
-    dataset_plot.main(cfg("dataset_plot", dir=root, out=tmp_path, episodes_per_task=2))
+    dataset_plot.main(cfg("dataset_plot", **{"data.dir": root, "out_dir": tmp_path, "episodes_per_task": 2}))
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert pngs == ["BottleGrasp_tactile.png", "CobGrasp_tactile.png", "PipettePress_tactile.png"]
     assert all((tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
@@ -59,9 +59,9 @@ def test_contact_onset_is_the_first_frame_over_one_newton():
 
 def test_export_then_import_from_the_cli_gives_back_the_same_dataset(root, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert cli(["export-lerobot", f"dir={root}", f"out={tmp_path / 'lerobot'}"]) == 0
+    assert cli(["export-lerobot", f"data.dir={root}", f"out_dir={tmp_path / 'lerobot'}"]) == 0
     assert (tmp_path / "lerobot" / "meta" / "retouch_rl_checksums.json").is_file()
-    assert cli(["import-lerobot", f"src={tmp_path / 'lerobot'}", f"out={tmp_path / 'back'}"]) == 0
+    assert cli(["import-lerobot", f"data.dir={tmp_path / 'lerobot'}", f"out_dir={tmp_path / 'back'}"]) == 0
     a, b = DemoDataset(root), DemoDataset(tmp_path / "back")
     assert len(a) == len(b) and a.meta.layout_fingerprint == b.meta.layout_fingerprint
     for e in range(len(a)):

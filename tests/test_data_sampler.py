@@ -24,7 +24,10 @@ def reference_window(ds, e, t):
     """The window spelled out from the definition, one frame at a time."""
     a = ds.arrays(e)
     T = ds.episodes[e].length
-    frame = lambda i: a["tactile"][min(max(i, 0), T - 1)]
+
+    def frame(i):
+        return a["tactile"][min(max(i, 0), T - 1)]
+
     return {
         Keys.TACTILE_WINDOW: np.stack([frame(t - HISTORY + 1 + k) for k in range(HISTORY)]),
         Keys.FUTURE_TACTILE: np.stack([frame(t + k) for k in range(HORIZON)]),
@@ -155,3 +158,25 @@ def test_tactile_augmentation_comes_from_the_data_config(ds):
     assert torch.equal(noisy[Keys.ACTION_CHUNK], clean[Keys.ACTION_CHUNK])
     with pytest.raises(ValueError, match=r"data.tactile_augment: unknown keys \['nosie'\]"):
         loader_from_config({**base, "tactile_augment": {"nosie": 0.1}}, dataset=ds)
+
+
+def test_slice_sampler_pads_short_episodes_but_never_starts_in_a_long_ones_tail():
+    """The facts the module docstring gives for not using TorchRL's SliceSampler (0.14.1), checked on
+    the installed version: it pads (last step repeated, flagged in ("collector", "mask")), but only
+    episodes shorter than the slice; a longer episode's last HORIZON - 1 starts are never drawn."""
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+
+    lengths = torch.tensor([40, 5])  # one episode longer than a chunk, one shorter
+    episode = torch.repeat_interleave(torch.arange(2), lengths)
+    step = torch.cat([torch.arange(int(n)) for n in lengths])
+    sampler = SliceSampler(slice_len=HORIZON, strict_length=False, pad_output=True, traj_key="episode")
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(len(step)), sampler=sampler, batch_size=HORIZON * 400)
+    rb.extend(TensorDict({"episode": episode, "step": step}, [len(step)]))
+    torch.manual_seed(0)
+    s = rb.sample().reshape(-1, HORIZON)
+    short = s["episode"][:, 0] == 1
+    assert (s["step"][short] == torch.tensor([0, 1, 2, 3] + [4] * (HORIZON - 4))).all()  # padded ...
+    assert (s["collector", "mask"][short].sum(1) == 5).all()  # ... and flagged
+    starts = set(s["step"][~short, 0].tolist())
+    assert starts == set(range(40 - HORIZON + 1))  # never 25..39, which make_window_loader draws

@@ -56,7 +56,7 @@ def test_rendering_falls_back_to_the_other_backend(tmp_path):
     code = textwrap.dedent(
         """
         import numpy as np
-        from retouch_rl.envs.render import MultiViewRenderer, _make_context
+        from retouch_rl.envs.render import MultiViewRenderer
         from retouch_rl.envs.sim import TactileHandSim
         sim = TactileHandSim("ButtonPress")
         sim.reset(0)

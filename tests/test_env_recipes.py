@@ -16,7 +16,7 @@ def cfg(name, **kw):
 
 def test_show_env_writes_views_and_heatmaps(tmp_path):
     out = tmp_path / "show.png"
-    show_env.main(cfg("show_env", task="ButtonPress", expert_steps=80, image_size=64, out=str(out)))
+    show_env.main(cfg("show_env", task="ButtonPress", expert_steps=80, image_size=64, out_file=str(out)))
     img = imageio.imread(out)
     assert img.ndim == 3 and img.shape[0] > 300 and img.shape[1] > 600
     assert not list(tmp_path.glob("*.tmp*"))
@@ -24,7 +24,7 @@ def test_show_env_writes_views_and_heatmaps(tmp_path):
 
 def test_expert_video_shows_the_rollout_until_success(tmp_path, capsys):
     out = tmp_path / "v.mp4"
-    expert_video.main(cfg("expert_video", task="ButtonPress", seed=1, image_size=48, every=5, out=str(out)))
+    expert_video.main(cfg("expert_video", task="ButtonPress", seed=1, image_size=48, every=5, out_file=str(out)))
     frames = [f for f in imageio.get_reader(out)]  # the ffmpeg reader has no finite len()
     assert len(frames) >= 10
     assert frames[0].shape[1] == 3 * 48

@@ -63,7 +63,7 @@ def test_suffix_mse_is_in_joint_units_over_the_suffix_and_joint_groups():
 def test_diagnostic_writes_the_table_json_and_plot(trained, tmp_path):
     root, ds, _ = trained
     cfg = OmegaConf.load("configs/diagnose_refinement.yaml")
-    cfg.checkpoint, cfg.dataset, cfg.out_dir, cfg.stride = str(root / "run"), str(root / "demos"), str(tmp_path), 4
+    cfg.checkpoint, cfg.data.dir, cfg.out_dir, cfg.stride = str(root / "run"), str(root / "demos"), str(tmp_path), 4
     diag.main(cfg)
     results = json.loads((tmp_path / "refinement_diagnostic.json").read_text())
     chunks = sum(len(range(0, ds.episodes[e].length, 4)) for e in ds.split.ids("test"))

@@ -21,13 +21,13 @@ from safetensors import safe_open
 from retouch_rl.collectors.evaluation import EvalPlan, evaluate_checkpoint
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.data.synthetic import write_synthetic_dataset
+from retouch_rl.integrity import tree_digest
 from retouch_rl.modules.action_expert import tpe_config
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.objectives.tpe_pretraining import TPEPretrainLoss
 from retouch_rl.recipes import train
 from retouch_rl.training.checkpoint import load_checkpoint
-from retouch_rl.integrity import tree_digest
 
 TRAIN = ["model=tiny", "optim=tiny", "logger=csv", "device=cpu", "num_threads=1", "batch_size=4", "steps=4",
          "log_every=1", "ckpt_every=2", "eval_every=2", "eval_batches=1", "freeze_tpe_steps=0", "progress=false"]

@@ -8,6 +8,7 @@ import torch
 
 from retouch_rl.collectors import schedules as S
 from retouch_rl.collectors.latency import LatencyConfig, LatencyModel, ms_to_steps
+from retouch_rl.schema import HORIZON
 
 
 class Ledger:
@@ -146,3 +147,102 @@ def test_latency_config_rejects_bad_values():
         LatencyConfig(full_ms=-1.0)
     with pytest.raises(ValueError, match="control_dt"):
         LatencyModel(LatencyConfig(), control_dt=0.0)
+
+
+# --- the execution baselines' stream clock ----------------------------------------------------
+
+
+def run_stream(schedule, steps, latency=3, batch=1, resets=None):
+    """Step the stream clock; per env the steps where a call started, and 'hold' or the
+    (call number, action index) executed at each step."""
+    clock, trace = S.new_stream_clock(batch), [[] for _ in range(batch)]
+    calls, current, pending = [[] for _ in range(batch)], [None] * batch, [None] * batch
+    for t in range(steps):
+        if resets and t in resets:  # what the TensorDictPrimer does on a partial reset
+            m = resets[t]
+            clock = {k: torch.where(m, torch.zeros_like(v), v) for k, v in clock.items()}
+
+        def on_call(mask, _clock, t=t):
+            for i in mask.nonzero().flatten().tolist():
+                calls[i].append(t)
+                pending[i] = len(calls[i])
+            return latency
+
+        def on_land(mask, _clock):
+            for i in mask.nonzero().flatten().tolist():
+                current[i] = pending[i]
+
+        clock = S.plan_stream_step(clock, schedule, on_land=on_land, on_call=on_call)
+        hold = S.holding_stream(clock)
+        for i in range(batch):
+            trace[i].append("hold" if hold[i] else (current[i], HORIZON - int(clock["left"][i])))
+        clock = S.advance_stream(clock)
+    return trace, clock, calls
+
+
+def test_temporal_ensemble_calls_as_soon_as_the_previous_call_landed():
+    schedule = S.make_schedule("temporal_ensemble")
+    trace, clock, calls = run_stream(schedule, steps=20)
+    assert calls[0] == [0, 3, 6, 9, 12, 15, 18]  # one call in flight at a time
+    assert trace[0][:4] == ["hold"] * 3 + [(1, 3)]  # the first chunk from its action 3 (3 steps late)
+    assert trace[0][6] == (2, 3) and int(clock["held"][0]) == 3
+    assert run_stream(schedule, steps=5, latency=0)[2][0] == [0, 1, 2, 3, 4]  # ACT: every step
+    every5 = S.make_schedule("temporal_ensemble", options={"replan_every": 5})
+    assert run_stream(every5, steps=16)[2][0] == [0, 5, 10, 15]
+
+
+def test_rtc_calls_every_execution_horizon_and_executes_while_the_call_runs():
+    trace, clock, calls = run_stream(S.make_schedule("rtc"), steps=27)
+    assert calls[0] == [0, 8, 16, 24]
+    assert trace[0][8:12] == [(1, 8), (1, 9), (1, 10), (2, 3)]  # the old chunk runs during the call
+    assert int(clock["held"][0]) == 3 and int(clock["discarded"][0]) == 0
+    short = S.make_schedule("rtc", options={"execution_horizon": 2})  # shorter than the latency
+    assert run_stream(short, steps=10)[2][0] == [0, 3, 6, 9]
+
+
+def test_async_blend_calls_when_the_queue_falls_to_the_threshold():
+    trace, clock, calls = run_stream(S.make_schedule("async_blend"), steps=27)
+    assert calls[0] == [0, 8, 16, 24]  # 8 of 16 actions left: 0.5, LeRobot's default threshold
+    assert trace[0][10:12] == [(1, 10), (2, 3)] and int(clock["held"][0]) == 3
+    empty = S.make_schedule("async_blend", options={"queue_threshold": 0.0})  # only when the queue is empty
+    trace, clock, calls = run_stream(empty, steps=35)
+    assert calls[0] == [0, 16, 32] and trace[0][16:20] == ["hold"] * 3 + [(2, 3)]
+    assert int(clock["held"][0]) == 3 + 3 + 3
+
+
+def test_stream_result_older_than_a_chunk_is_discarded():
+    trace, clock, calls = run_stream(S.make_schedule("async_blend"), steps=20, latency=HORIZON + 1)
+    assert calls[0] == [0, 17] and trace[0] == ["hold"] * 20 and int(clock["discarded"][0]) == 1
+
+
+def test_stream_envs_keep_their_own_clock_across_partial_resets():
+    schedule = S.make_schedule("rtc")
+    trace, _, calls = run_stream(schedule, steps=30, batch=2, resets={10: torch.tensor([False, True])})
+    assert trace[0] == run_stream(schedule, steps=30)[0][0] and calls[0] == [0, 8, 16, 24]
+    assert calls[1] == [0, 8, 10, 18, 26] and trace[1][10:14] == ["hold"] * 3 + [(3, 3)]
+
+
+def test_stream_options_are_validated_in_one_line():
+    for options, field in (({"replan_every": 0}, "replan_every"), ({"execution_horizon": 17}, "execution_horizon"),
+                           ({"queue_threshold": 1.5}, "queue_threshold"), ({"guidance_beta": -1.0}, "guidance_beta"),
+                           ({"blend_old": float("inf")}, "blend_old"), ({"replan_every": 2.5}, "replan_every")):
+        with pytest.raises(ValueError, match=f"schedule_options.{field}: expected") as err:
+            S.make_schedule("temporal_ensemble", options=options)
+        assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="async_blend"):
+        S.make_schedule("sometimes")
+
+
+def test_the_wall_clock_runtime_refuses_the_execution_baselines():
+    from retouch_rl.runtime.executor import RealtimeExecutor, RuntimeConfig
+
+    class Policy:
+        def full_pass(self, td): ...
+        def refine(self, td, offset, update_latents=True): ...
+        def state_spec(self): ...
+
+    for name in S.STREAM_SCHEDULES:
+        with pytest.raises(ValueError, match=r"^schedule: the wall-clock runtime supports blocking, nonblocking, "
+                                             r"no_intra_chunk, fixed_latents, got '" + name) as err:
+            RealtimeExecutor(Policy(), robot=None, cfg=RuntimeConfig(schedule=name))
+        assert "\n" not in str(err.value)

@@ -5,10 +5,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from retouch_rl.integrity import IntegrityError, seal_json
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy, example_inputs
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
-from retouch_rl.integrity import IntegrityError, seal_json
 
 
 def _stats():

@@ -85,3 +85,16 @@ def test_sampler_reproduces_a_2d_gaussian_after_a_short_training_run():
     assert (fast.mean(0) - mean).abs().max() < 0.1
     assert (fine.mean(0) - mean).abs().max() < 0.1
     assert (torch.cov(fine.T) - cov).abs().max() < 0.12
+
+
+def test_masked_mean_is_the_mean_of_the_selected_elements_and_zero_when_none_is():
+    from retouch_rl.modules.masked_mean import masked_mean
+
+    values = torch.arange(24.0).reshape(2, 4, 3).requires_grad_()
+    mask = torch.tensor([[True, False, True, False], [False, False, False, True]])
+    assert masked_mean(values, mask).item() == values[mask].mean().item()  # (B, H) broadcast over the last dim
+    per_row = masked_mean(values.mean(-1), mask, dim=-1)
+    assert torch.equal(per_row, torch.stack([values[b].mean(-1)[mask[b]].mean() for b in range(2)]))
+    empty = masked_mean(values, torch.zeros(2, 4, dtype=torch.bool))
+    empty.backward()
+    assert empty.item() == 0.0 and values.grad is not None and not values.grad.any()

@@ -143,11 +143,11 @@ def test_pretraining_bad_values_are_refused_before_any_write(data_dir, tmp_path,
 def test_the_exported_encoder_carries_a_sha256_that_a_flipped_weight_fails(data_dir, tmp_path):
     from safetensors import safe_open
 
+    from retouch_rl.integrity import IntegrityError
     from retouch_rl.modules.action_expert import tpe_config
     from retouch_rl.modules.configuration import PolicyConfig
     from retouch_rl.modules.policy import ReTouchPolicy
     from retouch_rl.objectives.tpe_pretraining import TPEPretrainLoss
-    from retouch_rl.integrity import IntegrityError
 
     path = TPEPretrainLoss.build(tpe_config(PolicyConfig.preset("tiny"))).export_encoder(tmp_path / "e.safetensors")
     with safe_open(str(path), framework="pt") as fh:

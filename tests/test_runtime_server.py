@@ -11,8 +11,7 @@ import torch
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
-from retouch_rl.runtime import PolicyClient, PolicyServer, RealtimeExecutor, RuntimeConfig, ServerError, SimRobot
-from retouch_rl.runtime import wire
+from retouch_rl.runtime import PolicyClient, PolicyServer, RealtimeExecutor, RuntimeConfig, ServerError, SimRobot, wire
 from retouch_rl.schema import HISTORY, TACTILE_FRAME, VIEWS
 
 MAX_BYTES = 400_000  # a 32 px observation is about 80 kB

@@ -185,7 +185,7 @@ def soft_and_stiff():
 
 
 def test_the_expert_holds_the_force_window_with_its_finger_pads(soft_and_stiff):
-    for k, (termination, credit, log) in soft_and_stiff.items():
+    for termination, credit, log in soft_and_stiff.values():
         force = log[len(log) // 5:, 0]  # past the first press
         assert termination == "success" and credit == 1.0
         assert log[:, 2].mean() > 0.95  # the pads carry the press

@@ -10,6 +10,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from hydra import compose, initialize_config_module
 from omegaconf import OmegaConf
 
 from retouch_rl.envs import task as registry
@@ -121,8 +122,9 @@ def test_bad_task_modules_are_one_line_errors_naming_the_field(clean_registry, t
 
 # ---- task ids ------------------------------------------------------------------------------------
 def tiny_train_cfg(data_dir: Path):
-    return OmegaConf.create({"model": OmegaConf.to_container(OmegaConf.load(REPO / "configs/model/tiny.yaml")),
-                             "variant": "full", "data": {"dir": str(data_dir)}})
+    with initialize_config_module("retouch_rl.configs", version_base="1.3"):
+        model = compose("model_info", overrides=["model=tiny"]).model
+    return OmegaConf.create({"model": OmegaConf.to_container(model), "variant": "full", "data": {"dir": str(data_dir)}})
 
 
 def test_the_policy_numbers_tasks_by_its_dataset_and_evaluate_maps_them(clean_registry, tmp_path):

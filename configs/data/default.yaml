@@ -6,6 +6,7 @@ seed: 0               # sampler seed: batch k is a pure function of (seed, rank,
 task_weights: null    # null: proportional to each task's windows | uniform | {BottleGrasp: 2.0, ...}
 mode: random          # random: infinite, with replacement | epoch: every window once per epoch
 shuffle: true         # epoch mode only
+key_names: ours       # batch names: ours | torchrl: torchrl.data.vla's (retouch_rl/vla_keys.py); ReTouchLoss reads both
 augment:              # SPEC 6
   enabled: true
   brightness: 0.3     # colour jitter on every view

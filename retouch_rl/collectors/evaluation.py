@@ -19,11 +19,11 @@ The rollouts of a task and setting run in one of two ways (``EvalPlan.collector`
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase

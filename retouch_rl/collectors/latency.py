@@ -34,7 +34,7 @@ class LatencyConfig:
                 raise ValueError(f"latency.{name}: expected a finite value >= 0 ms, got {value}")
 
     @classmethod
-    def preset(cls, name: str) -> "LatencyConfig":
+    def preset(cls, name: str) -> LatencyConfig:
         """Fixed latency from a named preset (``paper`` or ``zero``)."""
         if name not in LATENCY_PRESETS:
             raise ValueError(f"latency preset: unknown {name!r}; valid: {', '.join(LATENCY_PRESETS)}")

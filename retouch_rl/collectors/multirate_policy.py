@@ -21,7 +21,9 @@ Shapes (B envs; an unbatched env is treated as B = 1):
        wrapped policy reads, and the state below.
   out: ``action`` (B, 18) and the state: C's ``state_spec()`` keys (context, chunk_state, noise,
        latents (B, 20, D)), ``chunk`` (B, 16, 18), the clock fields of ``schedules`` (B,),
-       ``last_action`` (B, 18), ``pending_chunk`` (B, 16, 18), ``pending_latents`` (B, 20, D).
+       ``last_action`` (B, 18), ``pending_chunk`` (B, 16, 18), ``pending_latents`` (B, 20, D);
+       the execution baselines (``schedule=temporal_ensemble|rtc|async_blend``) add the entries of
+       ``execution_baselines.stream_state_spec``.
 """
 from __future__ import annotations
 
@@ -111,15 +113,22 @@ class MultiRatePolicy(TensorDictModuleBase):
         seed: int = 0,
         input_keys: tuple = POLICY_INPUTS,
         validate: bool = True,
+        schedule_options: S.StreamOptions | dict | None = None,
     ) -> None:
         super().__init__()
         for name in ("full_pass", "refine", "state_spec"):
             if not callable(getattr(policy, name, None)):
                 raise ValueError(f"policy: expected an object with a {name}() method, got {type(policy).__name__}")
         self.policy = policy
-        self.schedule = S.make_schedule(schedule, offsets)
+        self.schedule = S.make_schedule(schedule, offsets, schedule_options)
         variant = getattr(getattr(policy, "cfg", None), "variant", "full")
         S.check_variant(self.schedule, variant)
+        self.stream = None  # the execution baselines stream full passes (execution_baselines.py)
+        if self.schedule.stream is not None:
+            # Imported here: execution_baselines reads this module's keys and helpers.
+            from retouch_rl.collectors.execution_baselines import StreamExecution
+
+            self.stream = StreamExecution(self.schedule, policy)
         self.latency = LatencyModel(latency or LatencyConfig(), control_dt)
         self.seed = int(seed)
         self.input_keys = tuple(input_keys)
@@ -146,6 +155,10 @@ class MultiRatePolicy(TensorDictModuleBase):
                 inner[name] = Bounded(0, HORIZON - 1, (), dtype=dtype)
             else:
                 inner[name] = Unbounded((), dtype=dtype)
+        if self.stream is not None:
+            from retouch_rl.collectors.execution_baselines import stream_state_spec
+
+            inner.update(stream_state_spec(self.schedule))
         return Composite({Keys.POLICY: inner})
 
     def state_spec(self) -> Composite:
@@ -186,6 +199,19 @@ class MultiRatePolicy(TensorDictModuleBase):
         # The command held while the first chunk is computed is the pose the episode started in.
         last = torch.where(clock["active"][:, None], state.get(LAST_ACTION[1]), proprio)
 
+        if self.stream is not None:
+            action, clock = self.stream.step(self, tensordict, state, clock, last)
+        else:
+            action, clock = self._chunk_step(tensordict, state, clock, last)
+
+        state.set(LAST_ACTION[1], action)
+        for name, value in clock.items():
+            state.set(name, value)
+        state.write_into(tensordict)
+        return tensordict.set(Keys.ACTION, state.lower(action))
+
+    def _chunk_step(self, tensordict: TensorDictBase, state: _CarriedState, clock: dict, last: torch.Tensor):
+        """The chunk schedules' step: land, call, act; returns ``(action (B, 18), clock)``."""
         clock = S.plan_step(
             clock,
             self.schedule,
@@ -197,29 +223,23 @@ class MultiRatePolicy(TensorDictModuleBase):
         chunk = state.get(Keys.CHUNK[1])
         planned = chunk.gather(1, clock["phase"].view(-1, 1, 1).expand(-1, 1, STATE_DIM)).squeeze(1)
         action = torch.where(hold[:, None], last, planned)
-        clock = S.advance(clock, self.schedule)
+        return action, S.advance(clock, self.schedule)
 
-        state.set(LAST_ACTION[1], action)
-        for name, value in clock.items():
-            state.set(name, value)
-        state.write_into(tensordict)
-        return tensordict.set(Keys.ACTION, state.lower(action))
-
-    def _land(self, state: "_CarriedState", mask: torch.Tensor) -> None:
+    def _land(self, state: _CarriedState, mask: torch.Tensor) -> None:
         """Swap the landed refinement results of ``mask`` envs into the current chunk and latents."""
         for key, pending in ((Keys.CHUNK, PENDING_CHUNK), (Keys.LATENTS, PENDING_LATENTS)):
             now = state.get(key[1])
             m = mask.view(-1, *([1] * (now.ndim - 1)))
             state.set(key[1], torch.where(m, state.get(pending[1]), now))
 
-    def _select(self, tensordict: TensorDictBase, state: "_CarriedState", idx: torch.Tensor | None) -> TensorDictBase:
+    def _select(self, tensordict: TensorDictBase, state: _CarriedState, idx: torch.Tensor | None) -> TensorDictBase:
         """The envs ``idx`` of the policy inputs (batched), with the current (partly updated) state."""
         work = tensordict.select(*(k for k in self.input_keys if k != Keys.POLICY), strict=False)  # shallow
         work = work.unsqueeze(0) if state.unbatched else work
         view = work.set(Keys.POLICY, state.as_tensordict())
         return view if idx is None else view[idx]
 
-    def _full_pass(self, tensordict: TensorDictBase, state: "_CarriedState", due: torch.Tensor) -> int:
+    def _full_pass(self, tensordict: TensorDictBase, state: _CarriedState, due: torch.Tensor) -> int:
         """Run ``full_pass`` on the ``due`` envs with fresh noise; return its latency in steps."""
         idx = _rows(due)
         sub = self._select(tensordict, state, idx)
@@ -233,7 +253,7 @@ class MultiRatePolicy(TensorDictModuleBase):
                 state.set(key[1], _scatter(state.get(key[1]), idx, out.get(key)))
         return steps
 
-    def _refine(self, tensordict: TensorDictBase, state: "_CarriedState", offset: int, due: torch.Tensor) -> int:
+    def _refine(self, tensordict: TensorDictBase, state: _CarriedState, offset: int, due: torch.Tensor) -> int:
         """Run ``refine`` on the ``due`` envs; its result waits as pending until it lands."""
         idx = _rows(due)
         sub = self._select(tensordict, state, idx)

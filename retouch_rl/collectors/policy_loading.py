@@ -18,10 +18,11 @@ A policy numbers tasks by its ``cfg.task_names`` (the task list of the data it w
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from retouch_rl.integrity import load_state_checked
+from retouch_rl.layout import TactileLayout
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.training.checkpoint import CheckpointMismatchError, load_checkpoint
@@ -50,7 +51,9 @@ def load_training_checkpoint(path: Path) -> ReTouchPolicy:
         raise CheckpointMismatchError(f"checkpoint {path}: not a policy training checkpoint "
                                       "(expected 'model' and 'model_config')")
     try:
-        policy = ReTouchPolicy(PolicyConfig.from_stored(ckpt["model_config"]))
+        spec = ckpt.get("layout_spec")  # absent from checkpoints written before it was stored: the built-in hand
+        policy = ReTouchPolicy(PolicyConfig.from_stored(ckpt["model_config"]),
+                               layout=TactileLayout.from_dict(spec) if spec else None)
     except (TypeError, ValueError) as e:
         raise CheckpointMismatchError(f"checkpoint {path}: its model_config does not build a policy ({e})") from e
     ema = ckpt.get("ema") or {}

@@ -15,21 +15,23 @@ from matplotlib import colormaps
 from PIL import Image, ImageDraw
 
 from retouch_rl.atomic import atomic_path
-from retouch_rl.schema import NUM_FINGERS, VIEWS, Keys
+from retouch_rl.schema import VIEWS, Keys
 
 PAD_ROWS, PAD_COLS = 12, 10  # taxel j = row * 10 + col [layout]
 FORCE_SCALE_N = 2.0  # force norm shown at full color
 
 
-def tactile_heatmap(frame: torch.Tensor, width: int) -> np.ndarray:
-    """(5, 120, 3) taxel forces -> (h, width, 3) uint8 heat-map strip, fingers left to right."""
-    norm = frame.float().norm(dim=-1).clamp(max=FORCE_SCALE_N) / FORCE_SCALE_N  # (5, 120)
-    grid = norm.view(NUM_FINGERS, PAD_ROWS, PAD_COLS)
-    gap = torch.full((PAD_ROWS, 1), float("nan"))  # grey separators between the fingers
-    strip = torch.cat([t for f in range(NUM_FINGERS) for t in (grid[f], gap)][:-1], dim=1)
+def tactile_heatmap(frame: torch.Tensor, width: int, grid: tuple[int, int] = (PAD_ROWS, PAD_COLS)) -> np.ndarray:
+    """(F, rows * cols, 3) taxel forces, e.g. (5, 120, 3) -> (h, width, 3) uint8 heat-map strip, fingers
+    left to right; ``grid`` is the layout's pad grid."""
+    norm = frame.float().norm(dim=-1).clamp(max=FORCE_SCALE_N) / FORCE_SCALE_N  # (F, N)
+    rows, cols = grid
+    pads = norm.view(-1, rows, cols)
+    gap = torch.full((rows, 1), float("nan"))  # grey separators between the fingers
+    strip = torch.cat([t for pad in pads for t in (pad, gap)][:-1], dim=1)
     cmap = colormaps["inferno"].with_extremes(bad=(0.5, 0.5, 0.5))
     rgb = (cmap(np.ma.masked_invalid(strip.numpy()))[..., :3] * 255).astype(np.uint8)
-    height = max(1, round(width * PAD_ROWS / strip.shape[1]))
+    height = max(1, round(width * rows / strip.shape[1]))
     return np.asarray(Image.fromarray(rgb).resize((width, height), Image.NEAREST))
 
 

@@ -22,6 +22,7 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict
 
 from ..layout import TactileLayout
+from ..schema import tactile_frame
 from . import format as fmt
 from .split import PAPER_TEST_FRACTION, SPLIT_KEYS, Split, make_split
 from .stats import STATS_FILE_KEYS, DatasetStats, compute_stats, is_older_cache
@@ -81,7 +82,8 @@ class DemoDataset:
         raw = fmt.parse_json(meta_path, "dataset metadata")
         fmt.check_schema_version(raw, meta_path)  # first: another version's keys are not corruption
         raw = fmt.check_json(raw, meta_path, "dataset metadata", keys=fmt.META_KEYS)
-        self.episodes = self._scan_episodes(raw)
+        layout_stored = _stored_layout(raw, meta_path)
+        self.episodes = self._scan_episodes(raw, layout_stored)
         self.meta = DatasetMeta(
             schema_version=raw["schema_version"],
             tasks=tuple(raw["tasks"]),
@@ -90,7 +92,7 @@ class DemoDataset:
             fps=float(raw["fps"]),
             views=tuple(raw["views"]),
             image_shape=tuple(raw["image_shape"]),
-            layout=_stored_layout(raw, meta_path),
+            layout=layout_stored,
             layout_fingerprint=raw["layout_fingerprint"],
             episode_lengths=tuple(e.length for e in self.episodes),
             episode_tasks=tuple(e.task for e in self.episodes),
@@ -106,10 +108,10 @@ class DemoDataset:
         self._stats: DatasetStats | None = None
 
     # ---- episodes --------------------------------------------------------------------------------
-    def _scan_episodes(self, raw: dict) -> list[EpisodeInfo]:
+    def _scan_episodes(self, raw: dict, layout: TactileLayout) -> list[EpisodeInfo]:
         folder = self.root / fmt.EPISODES_DIR
         names = sorted(p.name for p in folder.iterdir() if p.name.startswith("ep_")) if folder.is_dir() else []
-        fields = fmt.step_fields(raw["views"], raw["image_shape"])
+        fields = fmt.step_fields(raw["views"], raw["image_shape"], tactile_frame(layout))
         episodes = []
         for i, name in enumerate(names):
             if name != fmt.episode_name(i):
@@ -129,7 +131,8 @@ class DemoDataset:
         return self.meta.layout
 
     def arrays(self, index: int) -> dict[str, np.memmap]:
-        """Read-only memmaps of episode ``index``: ``tactile`` (T,5,120,3), ``proprio``/``action``
+        """Read-only memmaps of episode ``index``: ``tactile`` (T,F,N,3) (``(T,5,120,3)`` for the built-in
+        hand), ``proprio``/``action``
         (T,18), ``score`` (T,), ``images/<view>`` (T,H,W,3) uint8. The first call per episode
         checks every file's crc32."""
         if index in self._open:

@@ -17,15 +17,15 @@ import os
 import shutil
 import uuid
 import zlib
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from ..layout import TactileLayout, builtin_layout
-from ..schema import SCHEMA_VERSION, VIEWS, check_tensor
+from ..schema import SCHEMA_VERSION, VIEWS, check_tensor, tactile_frame
 from . import format as fmt
 
 
@@ -113,7 +113,7 @@ class EpisodeWriter:
         if not meta_path.exists():
             fmt.write_json_atomic(meta_path, self.meta, seal=True)
         self._clean_tmp()
-        self.fields = fmt.step_fields(self.meta["views"], self.meta["image_shape"])
+        self.fields = fmt.step_fields(self.meta["views"], self.meta["image_shape"], tactile_frame(layout))
 
     # ---- bookkeeping -----------------------------------------------------------------------------
     @property

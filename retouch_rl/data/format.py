@@ -28,11 +28,12 @@ as it holds only the keys its writer knew.
 from __future__ import annotations
 
 import json
+from collections.abc import Collection
 from pathlib import Path
-from typing import Collection
 
 from retouch_rl.atomic import write_text_atomic
 from retouch_rl.integrity import DIGEST_KEY, json_digest
+
 from ..schema import SCHEMA_VERSION, STATE_DIM, TACTILE_FRAME, VIEWS
 
 FORMAT_NAME = "retouch-rl demonstrations"
@@ -66,9 +67,10 @@ def image_field(view: str) -> str:
     return f"images/{view}"
 
 
-def step_fields(views=VIEWS, image_shape=(96, 96, 3)) -> dict[str, tuple[tuple[int, ...], str]]:
-    """Every per-step field of an episode, with its per-step shape and numpy dtype."""
-    fields = dict(STEP_FIELDS)
+def step_fields(views=VIEWS, image_shape=(96, 96, 3), tactile=TACTILE_FRAME) -> dict[str, tuple[tuple[int, ...], str]]:
+    """Every per-step field of an episode, with its per-step shape and numpy dtype; ``tactile`` is the
+    recorded hand's ``(F, N, 3)`` frame (``schema.tactile_frame(layout)``)."""
+    fields = {**STEP_FIELDS, "tactile": (tuple(tactile), STEP_FIELDS["tactile"][1])}
     for v in views:
         fields[image_field(v)] = (tuple(image_shape), "uint8")
     return fields

@@ -3,9 +3,10 @@
 Layout written (and read)::
 
     meta/info.json                              codebase_version "v3.0", fps, features, path templates
-    meta/stats.json                             per-feature mean/std/min/max/count over all frames
+    meta/stats.json                             per feature: min/max/mean/std/count/q01/q10/q50/q90/q99
     meta/tasks.parquet                          task_index + the task text (the pandas index column)
-    meta/episodes/chunk-000/file-000.parquet    one row per episode: length, tasks, data file, frame range
+    meta/episodes/chunk-000/file-000.parquet    one row per episode: length, tasks, data file, frame range,
+                                                and the episode's own stats as stats/<feature>/<stat>
     data/chunk-000/file-000.parquet             one row per frame, episodes back to back
 
 Features: ``observation.images.<view>`` (dtype ``image``: PNG bytes in a ``{bytes, path}`` struct,
@@ -17,6 +18,10 @@ data file under ``videos/<key>/chunk-XXX/file-YYY.mp4``, episodes back to back, 
 retouch-rl's own metadata (task names, layout, split, per-episode score/success) rides along in
 ``info.json["retouch_rl"]`` and ``retouch_rl/*`` episode columns; a dataset without them (a real
 recording) imports with defaults.
+
+Statistics are LeRobot's set for ``observation.state``, ``observation.tactile`` and ``action``: the
+quantiles are exact (``np.quantile``, linear) where LeRobot estimates them from histograms, and the
+dataset-wide ones are taken over all frames where LeRobot averages the episodes' quantiles.
 
 Integrity: an export also writes ``meta/retouch_rl_checksums.json``, the SHA-256 of every other
 file, and import checks them before reading anything else, so a flipped byte is named by file.
@@ -31,8 +36,8 @@ import json
 import os
 import shutil
 import uuid
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -81,9 +86,9 @@ def _features(ds: DemoDataset, video: bool) -> dict:
     }
 
 
-def _fixed_list(x: np.ndarray) -> pa.Array:
-    """(N, *shape) float32 -> nested fixed-size lists, the parquet form of an ArrayND feature."""
-    arr = pa.array(np.ascontiguousarray(x, np.float32).reshape(-1))
+def _fixed_list(x: np.ndarray, dtype=np.float32) -> pa.Array:
+    """(N, *shape) -> nested fixed-size lists of ``dtype``, the parquet form of an ArrayND feature."""
+    arr = pa.array(np.ascontiguousarray(x, dtype).reshape(-1))
     for d in reversed(x.shape[1:]):
         arr = pa.FixedSizeListArray.from_arrays(arr, d)
     return arr
@@ -140,22 +145,51 @@ def _tasks_table(texts: list[str]) -> pa.Table:
     return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
 
 
-class _Moments:
-    def __init__(self):
-        self.n, self.s, self.ss, self.lo, self.hi = 0, 0.0, 0.0, None, None
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # LeRobot v3's q01, q10, q50, q90, q99
+STAT_FEATURES = {STATE: "proprio", TACTILE: "tactile", ACTION: "action"}  # feature -> stored field
+QUANTILE_NAMES = tuple(f"q{round(q * 100):02d}" for q in QUANTILES)
+STAT_NAMES = ("min", "max", "mean", "std", "count", *QUANTILE_NAMES)
+_QUANTILE_BLOCK_BYTES = 64 << 20  # float64 frames x columns held at once for the dataset-wide stats
 
-    def add(self, x: np.ndarray) -> None:
-        x = x.astype(np.float64)
-        self.n += len(x)
-        self.s = self.s + x.sum(0)
-        self.ss = self.ss + (x**2).sum(0)
-        self.lo = x.min(0) if self.lo is None else np.minimum(self.lo, x.min(0))
-        self.hi = x.max(0) if self.hi is None else np.maximum(self.hi, x.max(0))
 
-    def to_dict(self) -> dict:
-        mean = self.s / self.n
-        std = np.sqrt(np.maximum(self.ss / self.n - mean**2, 0))
-        return {"mean": np.atleast_1d(mean).tolist(), "std": np.atleast_1d(std).tolist(), "min": np.atleast_1d(self.lo).tolist(), "max": np.atleast_1d(self.hi).tolist(), "count": [self.n]}
+def feature_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot's statistics of the frames ``x`` ``(N, *shape)``, N >= 1: each of ``STAT_NAMES`` of
+    ``shape`` over the N frames (``std`` the population one), except ``count``, ``(1,)``."""
+    x = np.asarray(x, dtype=np.float64)
+    q = np.quantile(x, QUANTILES, axis=0)
+    moments = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    return {**moments, **dict(zip(QUANTILE_NAMES, q))}
+
+
+def dataset_stats(ds: DemoDataset, field: str) -> dict[str, np.ndarray]:
+    """``feature_stats`` of stored ``field`` over every frame of ``ds``, exact.
+
+    Quantiles need all frames at once, so the columns go in blocks that fit
+    ``_QUANTILE_BLOCK_BYTES``: the tactile frames of a whole dataset do not fit in memory.
+    """
+    shape = ds.arrays(0)[field].shape[1:]
+    width = int(np.prod(shape))
+    step = max(1, _QUANTILE_BLOCK_BYTES // (8 * ds.num_steps))
+    blocks = []
+    for c in range(0, width, step):
+        frames = [np.asarray(ds.arrays(e)[field]).reshape(ep.length, width)[:, c : c + step] for e, ep in enumerate(ds.episodes)]
+        blocks.append(feature_stats(np.concatenate(frames)))  # (N, step): one block of columns, every frame
+    out = {k: np.concatenate([b[k] for b in blocks]).reshape(shape) for k in STAT_NAMES if k != "count"}
+    return {**out, "count": blocks[0]["count"]}
+
+
+def _stats_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
+    return {feature: {k: np.asarray(v).tolist() for k, v in d.items()} for feature, d in stats.items()}
+
+
+def _episode_stats_columns(per_episode: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, pa.Array]:
+    """LeRobot v3's per-episode stats columns ``stats/<feature>/<stat>``, one row per episode."""
+    cols = {}
+    for feature in STAT_FEATURES:
+        for k in STAT_NAMES:
+            stacked = np.stack([e[feature][k] for e in per_episode])
+            cols[f"stats/{feature}/{k}"] = _fixed_list(stacked, np.int64 if k == "count" else np.float64)
+    return cols
 
 
 def export_lerobot(
@@ -247,8 +281,7 @@ def verify_checksums(root: str | Path) -> bool:
 
 def _write_export(ds: DemoDataset, out: Path, *, video: bool, data_files_size_in_mb: float, chunks_size: int, robot_type: str) -> None:
     (out / "meta").mkdir(parents=True, exist_ok=True)
-    moments = {k: _Moments() for k in (STATE, TACTILE, ACTION)}
-    episodes, writer, chunk, file, written, index = [], None, 0, 0, 0, 0
+    episodes, episode_stats, writer, chunk, file, written, index = [], [], None, 0, 0, 0, 0
     videos: dict[str, VideoWriter] = {}
     h, w, _ = ds.meta.image_shape
     limit = data_files_size_in_mb * 1024 * 1024
@@ -279,9 +312,7 @@ def _write_export(ds: DemoDataset, out: Path, *, video: bool, data_files_size_in
             video_cols.update({f"videos/{key}/chunk_index": chunk, f"videos/{key}/file_index": file,
                                f"videos/{key}/from_timestamp": start, f"videos/{key}/to_timestamp": vw.frames / ds.meta.fps})
         a = ds.arrays(e)
-        moments[STATE].add(np.asarray(a["proprio"]))
-        moments[ACTION].add(np.asarray(a["action"]))
-        moments[TACTILE].add(np.asarray(a["tactile"]))
+        episode_stats.append({feature: feature_stats(a[field]) for feature, field in STAT_FEATURES.items()})
         ep = ds.episodes[e]
         episodes.append(
             {
@@ -309,7 +340,11 @@ def _write_export(ds: DemoDataset, out: Path, *, video: bool, data_files_size_in
         vw.close()
     ep_path = out / EPISODES_PATH.format(chunk_index=0, file_index=0)
     ep_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.Table.from_pylist(episodes), ep_path)
+    table = pa.Table.from_pylist(episodes)
+    if episodes:
+        for name, col in _episode_stats_columns(episode_stats).items():
+            table = table.append_column(name, col)
+    pq.write_table(table, ep_path)
     pq.write_table(_tasks_table(_task_texts(ds)), out / "meta" / "tasks.parquet")
     info = {
         "codebase_version": CODEBASE_VERSION,
@@ -337,9 +372,8 @@ def _write_export(ds: DemoDataset, out: Path, *, video: bool, data_files_size_in
         },
     }
     fmt.write_json_atomic(out / "meta" / "info.json", info)
-    stats = {k: m.to_dict() for k, m in moments.items() if m.n}
-    stats = {k: {s: (np.asarray(v).reshape(TACTILE_FRAME).tolist() if k == TACTILE and s != "count" else v) for s, v in d.items()} for k, d in stats.items()}
-    fmt.write_json_atomic(out / "meta" / "stats.json", stats)
+    stats = {feature: dataset_stats(ds, field) for feature, field in STAT_FEATURES.items()} if ds.num_steps else {}
+    fmt.write_json_atomic(out / "meta" / "stats.json", _stats_json(stats))
 
 
 def read_lerobot_tasks(root: Path) -> dict[int, str]:
@@ -459,7 +493,7 @@ def _import_into(src: Path, dst: Path, info: dict, *, layout, views, task_names)
     if "split" in extra:
         split = Split.from_dict(extra["split"], info_path)
         fmt.write_json_atomic(dst / fmt.SPLIT_FILE, split.to_dict(), seal=True)
-        DemoDataset(dst).stats  # computed on the imported train split and cached
+        _ = DemoDataset(dst).stats  # computed on the imported train split and cached
     else:
         finalize_dataset(dst)
 

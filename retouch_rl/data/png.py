@@ -1,34 +1,36 @@
-"""A minimal lossless PNG codec (8-bit gray/RGB/RGBA, no interlace), in numpy + zlib.
+"""Lossless PNG images (8-bit gray/RGB/RGBA) through Pillow.
 
-LeRobot's ``image`` features are PNG bytes inside the parquet files; Pillow is not a dependency
-here, so this small codec writes and reads them. Encoding uses filter type 0 on every row, which
-every PNG reader accepts; decoding handles all five row filters. Decoding checks every chunk's
-crc32 and turns any malformed input (a bad zlib stream, a short chunk, a wrong size) into a
-``ValueError`` naming the image, so a corrupt file never surfaces as ``zlib.error``.
+LeRobot's ``image`` features are PNG bytes inside the parquet files. Pillow encodes and decodes
+them; this module pins the one format we accept and names the image in every error.
+
+Pillow skips the crc32 of the pixel chunks, and a flipped bit inside a deflate stream often
+still inflates, to wrong pixels. So before Pillow sees the bytes, every chunk's crc32 is checked
+(one C call per chunk): a damaged image is a ``ValueError`` naming it, never silent garbage or
+a ``zlib.error``/``OSError`` that says nothing of which image it was.
 """
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 
 import numpy as np
+from PIL import Image
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
-_CHANNELS = {0: 1, 2: 3, 6: 4}  # PNG colour type -> channels
-
-
-def _chunk(kind: bytes, data: bytes) -> bytes:
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+_MODES = ("L", "RGB", "RGBA")  # 8-bit gray/RGB/RGBA; gray is replicated and alpha dropped
+# What Pillow raises on a stream that passes the crc check but does not decode.
+_DECODE_ERRORS = (OSError, SyntaxError, EOFError, ValueError, zlib.error, struct.error)
 
 
 def encode_png(img: np.ndarray, level: int = 1) -> bytes:
-    """``(H, W, 3)`` uint8 -> PNG bytes."""
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-        raise ValueError(f"image: expected (H, W, 3) uint8, got {img.shape} {img.dtype}")
-    h, w, _ = img.shape
-    raw = np.concatenate([np.zeros((h, 1), np.uint8), np.ascontiguousarray(img).reshape(h, w * 3)], 1)
-    header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
-    return _SIGNATURE + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(raw.tobytes(), level)) + _chunk(b"IEND", b"")
+    """``(H, W, 3)`` uint8 -> PNG bytes (zlib ``level``: 1 is fast, 9 is small)."""
+    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image: expected (H, W, 3) uint8, got {getattr(img, 'shape', type(img).__name__)} "
+                         f"{getattr(img, 'dtype', '')}")
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="PNG", compress_level=int(level))
+    return buf.getvalue()
 
 
 def decode_png(data: bytes, name: str = "image") -> np.ndarray:
@@ -36,70 +38,39 @@ def decode_png(data: bytes, name: str = "image") -> np.ndarray:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise ValueError(f"{name}: expected PNG bytes, got {type(data).__name__}")
     data = bytes(data)
+    _check_chunks(data, name)
     try:
-        return _decode(data, name)
-    except (zlib.error, struct.error) as e:  # the codec's own errors say nothing of which image
-        raise ValueError(f"{name}: corrupt PNG ({type(e).__name__}: {e})") from None
+        with Image.open(io.BytesIO(data), formats=["PNG"]) as im:
+            im.load()
+            mode, rgb = im.mode, np.array(im.convert("RGB"))  # writable, as callers may edit it
+    except _DECODE_ERRORS as e:
+        raise ValueError(f"{name}: corrupt PNG ({type(e).__name__}: {' '.join(str(e).split())[:200]})") from None
+    if mode not in _MODES:
+        raise ValueError(f"{name}: unsupported PNG (mode {mode}); expected 8-bit gray/RGB/RGBA")
+    return rgb
 
 
-def _decode(data: bytes, name: str) -> np.ndarray:
+def _check_chunks(data: bytes, name: str) -> None:
+    """The signature, an 8-bit IHDR first, every chunk whole with a matching crc32, IEND last."""
     if data[:8] != _SIGNATURE:
         raise ValueError(f"{name}: not a PNG image")
-    pos, idat, header = 8, [], None
+    if data[12:16] != b"IHDR" or len(data) < 33:
+        raise ValueError(f"{name}: corrupt PNG (no IHDR chunk first)")
+    if data[24] != 8:  # Pillow reads 16-bit RGB as 8-bit without a word: refuse it here
+        raise ValueError(f"{name}: unsupported PNG (bit depth {data[24]}); expected 8-bit gray/RGB/RGBA")
+    view, pos = memoryview(data), 8
     while pos < len(data):
-        (length,) = struct.unpack(">I", data[pos : pos + 4])
-        kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + length]
-        (crc,) = struct.unpack(">I", data[pos + 8 + length : pos + 12 + length])
-        if zlib.crc32(kind + body) & 0xFFFFFFFF != crc:
+        if pos + 12 > len(data):
+            raise ValueError(f"{name}: corrupt PNG (truncated chunk header at byte {pos})")
+        (length,) = struct.unpack_from(">I", data, pos)
+        end = pos + 12 + length
+        if end > len(data):
+            raise ValueError(f"{name}: corrupt PNG (chunk at byte {pos} needs {length} bytes, {len(data) - pos - 12} left)")
+        kind = data[pos + 4 : pos + 8]
+        (crc,) = struct.unpack_from(">I", data, end - 4)
+        if zlib.crc32(view[pos + 4 : end - 4]) != crc:
             raise ValueError(f"{name}: corrupt PNG (crc32 of chunk {kind!r} at byte {pos} does not match)")
-        pos += 12 + length
-        if kind == b"IHDR":
-            header = struct.unpack(">IIBBBBB", body)
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            break
-    if header is None:
-        raise ValueError(f"{name}: PNG without IHDR")
-    w, h, depth, ctype, _, _, interlace = header
-    if depth != 8 or ctype not in _CHANNELS or interlace:
-        raise ValueError(f"{name}: unsupported PNG (bit depth {depth}, colour type {ctype}, interlace {interlace}); expected 8-bit gray/RGB/RGBA")
-    c = _CHANNELS[ctype]
-    raw = zlib.decompress(b"".join(idat))
-    if len(raw) != h * (1 + w * c):
-        raise ValueError(f"{name}: corrupt PNG ({len(raw)} bytes of pixel rows, expected {h * (1 + w * c)} for {w}x{h})")
-    rows = np.frombuffer(raw, np.uint8).reshape(h, 1 + w * c)
-    out = _unfilter(rows[:, 0], rows[:, 1:].astype(np.int32), c, name).reshape(h, w, c)
-    if c == 1:
-        out = np.repeat(out, 3, axis=2)
-    return np.ascontiguousarray(out[:, :, :3])
-
-
-def _unfilter(kinds: np.ndarray, rows: np.ndarray, bpp: int, name: str) -> np.ndarray:
-    out = np.zeros_like(rows)
-    prev = np.zeros(rows.shape[1], np.int32)
-    for y, kind in enumerate(kinds):
-        x = rows[y]
-        if kind == 0:
-            cur = x
-        elif kind == 1:  # Sub: running sum per channel along the row
-            cur = np.cumsum(x.reshape(-1, bpp), 0).reshape(-1) % 256
-        elif kind == 2:  # Up
-            cur = (x + prev) % 256
-        elif kind in (3, 4):  # Average, Paeth: sequential along the row
-            cur = x.copy()
-            for i in range(len(x)):
-                left = cur[i - bpp] if i >= bpp else 0
-                if kind == 3:
-                    cur[i] = (x[i] + (left + prev[i]) // 2) % 256
-                else:
-                    ul = prev[i - bpp] if i >= bpp else 0
-                    p = left + prev[i] - ul
-                    pa, pb, pc = abs(p - left), abs(p - prev[i]), abs(p - ul)
-                    pred = left if pa <= pb and pa <= pc else (prev[i] if pb <= pc else ul)
-                    cur[i] = (x[i] + pred) % 256
-        else:
-            raise ValueError(f"{name}: corrupt PNG (row filter {kind})")
-        out[y] = cur
-        prev = cur
-    return out.astype(np.uint8)
+        pos = end
+        if kind == b"IEND":
+            return
+    raise ValueError(f"{name}: corrupt PNG (no IEND chunk: truncated)")

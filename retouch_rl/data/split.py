@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -50,7 +50,7 @@ class Split:
         }
 
     @classmethod
-    def from_dict(cls, d: dict, path: Path | str = fmt.SPLIT_FILE) -> "Split":
+    def from_dict(cls, d: dict, path: Path | str = fmt.SPLIT_FILE) -> Split:
         try:
             split = cls(tuple(int(i) for i in d["train"]), tuple(int(i) for i in d["test"]), int(d["seed"]), float(d["test_fraction"]))
         except (KeyError, TypeError, ValueError) as e:

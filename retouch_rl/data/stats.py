@@ -13,16 +13,15 @@ normalizing by it would blow the losses up silently.
 """
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping
 
 import numpy as np
 import torch
 
-from retouch_rl.schema import HORIZON
+from retouch_rl.schema import HORIZON, STD_FLOOR
 
-STD_FLOOR = 1e-6  # a constant dimension (e.g. a joint the expert never moves) must not divide by 0
 CHUNK_STEPS = 256  # frames read at a time while streaming
 NAMES = ("taxel", "action", "proprio", "action_delta")
 STAT_KEYS = tuple(f"{n}_{s}" for n in NAMES for s in ("mean", "std"))
@@ -60,7 +59,7 @@ class DatasetStats:
         return {**d, "num_frames": self.num_frames, "split_id": self.split_id}
 
     @classmethod
-    def from_dict(cls, d: Mapping, path: str | Path = "stats.json") -> "DatasetStats":
+    def from_dict(cls, d: Mapping, path: str | Path = "stats.json") -> DatasetStats:
         """Statistics from their ``to_dict`` form; a missing entry, a wrong length, a non-finite
         mean or a std that is not > 0 is a ``ValueError`` naming ``path`` and the entry."""
         missing = [k for k in STATS_FILE_KEYS if k not in d]

@@ -8,14 +8,14 @@ coloured gradient with noise. Same seed -> the same bytes.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
 
-from ..layout import builtin_layout
-from ..schema import STATE_DIM, TACTILE_FRAME, VIEWS
+from ..layout import TactileLayout, builtin_layout
+from ..schema import STATE_DIM, VIEWS, tactile_frame
 from .dataset import DemoDataset, finalize_dataset
 from .episode_writer import EpisodeWriter
 from .split import PAPER_TEST_FRACTION
@@ -23,12 +23,15 @@ from .split import PAPER_TEST_FRACTION
 SYNTHETIC_TASKS = ("PipettePress", "BottleGrasp", "CobGrasp")
 
 
-def synthetic_episode(rng: np.random.Generator, length: int, image_size: int, views: Sequence[str] = VIEWS) -> dict[str, torch.Tensor]:
-    """One episode's per-step arrays (``tactile``, ``proprio``, ``action``, ``score``, images)."""
+def synthetic_episode(rng: np.random.Generator, length: int, image_size: int, views: Sequence[str] = VIEWS,
+                      layout: TactileLayout | None = None) -> dict[str, torch.Tensor]:
+    """One episode's per-step arrays (``tactile`` ``(T, *tactile_frame(layout))``, ``proprio``, ``action``,
+    ``score``, images); ``layout`` is the hand (default: the built-in one)."""
+    layout = layout or builtin_layout()
     action = np.cumsum(rng.normal(0, 0.02, (length, STATE_DIM)), 0) + rng.normal(0, 0.3, STATE_DIM)
     proprio = np.concatenate([action[:1], action[:-1]], 0) + rng.normal(0, 1e-3, (length, STATE_DIM))
-    f, n, _ = TACTILE_FRAME
-    side = 10  # taxel grid columns; rows = n // side
+    f, n, _ = tactile_frame(layout)
+    side = layout.grid[1]  # taxel grid columns; rows = n // side
     rows, cols = np.divmod(np.arange(n), side)
     onset = int(rng.integers(0, max(length, 1)))
     tactile = rng.normal(0, 0.01, (length, f, n, 3))
@@ -67,9 +70,11 @@ def write_synthetic_dataset(
     seed: int = 0,
     test_fraction: float = PAPER_TEST_FRACTION,
     control_dt: float = 0.02,
+    layout: TactileLayout | None = None,
 ) -> DemoDataset:
     """Write ``num_episodes`` generated episodes (tasks round-robin) into ``root`` and finalize
-    its split and statistics; returns the opened dataset."""
+    its split and statistics; returns the opened dataset. ``layout``: the recorded hand (default built-in)."""
+    layout = layout or builtin_layout()
     if min_length < 1 or max_length < min_length:
         raise ValueError(f"episode lengths: expected 1 <= min_length <= max_length, got {min_length}, {max_length}")
     writer = EpisodeWriter(
@@ -78,12 +83,12 @@ def write_synthetic_dataset(
         control_dt=control_dt,
         views=views,
         image_shape=(image_size, image_size, 3),
-        layout=builtin_layout(),
+        layout=layout,
         instructions={t: f"do the {t} task" for t in tasks},
     )
     rng = np.random.default_rng(seed)
     for i in range(writer.num_episodes(), num_episodes):
         length = int(rng.integers(min_length, max_length + 1))
         task = tasks[i % len(tasks)]
-        writer.write(synthetic_episode(rng, length, image_size, views), task=task, success=True, score=1.0, seed=seed)
+        writer.write(synthetic_episode(rng, length, image_size, views, layout), task=task, success=True, score=1.0, seed=seed)
     return finalize_dataset(root, test_fraction=test_fraction, seed=seed)

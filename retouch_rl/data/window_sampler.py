@@ -1,8 +1,23 @@
 """Sampling training windows from a ``DemoDataset`` split, and the batch loader recipes use.
 
-Every chunk start ``t`` in ``[0, T)`` of every episode of the split is a window (TorchRL's
-``SliceSampler`` only starts slices where the whole slice fits, which would never train the last
-15 steps of an episode; hence this sampler over the memmaps). Two modes:
+Every chunk start ``t`` in ``[0, T)`` of every episode of the split is a window. Why not TorchRL's
+``SliceSampler`` (0.14.1)? It does pad: ``strict_length=False, pad_output=True`` repeats the last
+step and flags it in ``("collector", "mask")``, as ``action_mask`` does here. What it cannot give:
+
+- every start: it pads only episodes shorter than the slice; in a longer one a slice starts only
+  where it fits, so the last 15 starts are never drawn. ``span=(False, True)`` reaches them, but
+  those slices then come back short (ragged), or padded down to slices with no real step at all;
+- one window per draw: it draws an episode, then a start, so a short episode's windows are drawn
+  more often than a long one's; here every window (or every window of a task) is equally likely;
+- the window's shape: a window is not one contiguous slice. The tactile history ``t-9..t`` repeats
+  the first frame before the start, the chunk ``t..t+15`` the last step after the end, the offset
+  windows ``T_{t+o}`` are clamped at both ends, and the images are read at ``t`` only, where a
+  25-frame slice would decode 25 frames of every view to use one (``windows.py``);
+- a batch as a pure function of ``(seed, rank, k)``: a resumed run starts at batch ``k`` without
+  replaying the draws before it, and DDP ranks take disjoint shards of one draw.
+
+So batches are drawn here as flat window numbers and read straight from the episodes' memmaps.
+Two modes:
 
 - ``"random"`` (training): infinite; a batch first draws a task by ``task_weights`` (default:
   proportional to the task's windows, i.e. uniform over all windows), then a window uniformly
@@ -16,18 +31,19 @@ its ``r``-th slice, so ranks see disjoint shards of the sampled windows.
 """
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from ..schema import Keys
+from ..vla_keys import to_torchrl_vla
 from . import format as fmt
 from .augment import AugmentConfig, augment_images
-from .tactile_augment import TactileAugmentConfig, augment_tactile
 from .dataset import DemoDataset
+from .tactile_augment import TactileAugmentConfig, augment_tactile
 from .windows import read_windows
 
 
@@ -41,7 +57,7 @@ class WindowIndex:
     tasks: np.ndarray  # (E,) task name per episode
 
     @classmethod
-    def build(cls, dataset: DemoDataset, ids: Sequence[int]) -> "WindowIndex":
+    def build(cls, dataset: DemoDataset, ids: Sequence[int]) -> WindowIndex:
         ids = np.asarray(sorted(ids), dtype=np.int64)
         lengths = np.asarray([dataset.episodes[i].length for i in ids], dtype=np.int64)
         tasks = np.asarray([dataset.episodes[i].task for i in ids], dtype=object)
@@ -133,8 +149,23 @@ class WindowSampler:
         return flat[self.rank * self.batch_size : (self.rank + 1) * self.batch_size]
 
 
+KEY_CONVENTIONS = ("ours", "torchrl")  # data.key_names: the names a loader's batches carry
+
+
+def check_key_convention(key_names) -> str:
+    """``data.key_names`` as given, or a ``ValueError`` naming the field and the valid values."""
+    if key_names not in KEY_CONVENTIONS:
+        raise ValueError(f"data.key_names: expected one of {list(KEY_CONVENTIONS)}, got {key_names!r}")
+    return key_names
+
+
 class WindowLoader:
-    """Iterable of TensorDict batches (keys in ``read_windows``); resumable via ``state_dict``."""
+    """Iterable of TensorDict batches (keys in ``read_windows``); resumable via ``state_dict``.
+
+    ``key_names="torchrl"`` renames every batch to TorchRL's VLA keys (``retouch_rl/vla_keys.py``:
+    ``("observation", "state")``, ``("vla_action", "chunk")``, ``action_is_pad = ~action_mask`` ...)
+    after the augmentations, which read ours.
+    """
 
     def __init__(
         self,
@@ -145,8 +176,10 @@ class WindowLoader:
         num_batches: int | None = None,
         check_finite: bool = True,
         tactile_augment: TactileAugmentConfig | None = None,
+        key_names: str = "ours",
     ) -> None:
         self.dataset, self.sampler, self.augment = dataset, sampler, augment
+        self.key_names = check_key_convention(key_names)
         self.tactile_augment = tactile_augment if tactile_augment is not None and tactile_augment.active else None
         self.num_batches, self.check_finite = num_batches, check_finite
         self.position = 0  # batches handed out so far
@@ -190,7 +223,7 @@ class WindowLoader:
                 td[Keys.IMAGES, v] = x
         if self.tactile_augment is not None:
             augment_tactile(td, self.tactile_augment, self._generator(k, 2))
-        return td
+        return to_torchrl_vla(td) if self.key_names == "torchrl" else td
 
     def _generator(self, k: int, stream: int) -> torch.Generator:
         """Batch ``k``'s generator for one augmentation stream: a pure function of (seed, k, rank)."""
@@ -232,13 +265,15 @@ def make_window_loader(
     num_batches: int | None = None,
     check_finite: bool = True,
     tactile_augment: TactileAugmentConfig | None = None,
+    key_names: str = "ours",
 ) -> WindowLoader:
     """A loader of window batches from ``split`` of ``dataset`` (see the module docstring).
 
     ``task_weights``: None (proportional to data), ``"uniform"``, or ``{task: weight}`` (tasks not
     listed get weight 0, which also selects tasks). ``augment``: True for SPEC 6 defaults, an
     ``AugmentConfig``, or False. ``tactile_augment``: sensor-error augmentation of the observed
-    tactile windows (``data/tactile_augment.py``), None for none.
+    tactile windows (``data/tactile_augment.py``), None for none. ``key_names``: ``"ours"`` or
+    ``"torchrl"``, the names the batches carry (see ``WindowLoader``).
     """
     ids = dataset.split.ids(split)
     if not ids:
@@ -255,14 +290,14 @@ def make_window_loader(
     )
     aug = AugmentConfig() if augment is True else (augment or None)
     return WindowLoader(dataset, sampler, augment=aug, num_batches=num_batches, check_finite=check_finite,
-                        tactile_augment=tactile_augment)
+                        tactile_augment=tactile_augment, key_names=key_names)
 
 
 def loader_from_config(
     cfg: Mapping, *, split: str = "train", rank: int = 0, world_size: int = 1, dataset: DemoDataset | None = None, **overrides
 ) -> WindowLoader:
     """Build a loader from a ``configs/data`` group entry (``dir``, ``batch_size``, ``seed``,
-    ``task_weights``, ``augment``, ``mode``...); ``dataset`` reuses an already opened one."""
+    ``task_weights``, ``augment``, ``mode``, ``key_names``...); ``dataset`` reuses an already opened one."""
     cfg = {**dict(cfg), **overrides}
     if dataset is None and not cfg.get("dir"):
         raise ValueError("data.dir: no dataset folder given; pass data.dir=<folder written by `retouch-rl collect`>")
@@ -288,4 +323,5 @@ def loader_from_config(
         shuffle=bool(cfg.get("shuffle", True)),
         num_batches=cfg.get("num_batches"),
         tactile_augment=TactileAugmentConfig(**tactile) if tactile else None,
+        key_names=cfg.get("key_names", "ours"),
     )

@@ -14,13 +14,13 @@ episode's memmaps with ``np.take`` straight into preallocated batch buffers.
 """
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
-from ..schema import HISTORY, HORIZON, REFINE_OFFSETS, STATE_DIM, TACTILE_FRAME, Keys
+from ..schema import HISTORY, HORIZON, REFINE_OFFSETS, STATE_DIM, Keys, tactile_frame
 from .dataset import DemoDataset
 from .format import image_field
 
@@ -50,11 +50,12 @@ def read_windows(dataset: DemoDataset, episodes: Sequence[int], starts: Sequence
     """The batch of windows ``(episodes[i], starts[i])`` as a TensorDict with batch size ``[B]``."""
     b = len(episodes)
     h, w, _ = dataset.meta.image_shape
+    frame = tactile_frame(dataset.layout)  # the dataset's hand, checked against its files when opened
     n_off = len(REFINE_OFFSETS)
     out = {
-        Keys.TACTILE_WINDOW: torch.empty(b, HISTORY, *TACTILE_FRAME),
-        Keys.FUTURE_TACTILE: torch.empty(b, HORIZON, *TACTILE_FRAME),
-        Keys.OFFSET_TACTILE_WINDOWS: torch.empty(b, n_off, HISTORY, *TACTILE_FRAME),
+        Keys.TACTILE_WINDOW: torch.empty(b, HISTORY, *frame),
+        Keys.FUTURE_TACTILE: torch.empty(b, HORIZON, *frame),
+        Keys.OFFSET_TACTILE_WINDOWS: torch.empty(b, n_off, HISTORY, *frame),
         Keys.ACTION_CHUNK: torch.empty(b, HORIZON, STATE_DIM),
         Keys.ACTION_MASK: torch.empty(b, HORIZON, dtype=torch.bool),
         Keys.PROPRIO: torch.empty(b, STATE_DIM),
@@ -62,7 +63,7 @@ def read_windows(dataset: DemoDataset, episodes: Sequence[int], starts: Sequence
     images = {v: torch.empty(b, h, w, 3, dtype=torch.uint8) for v in dataset.meta.views}
     np_out = {k: v.numpy() for k, v in out.items()}
     np_img = {v: x.numpy() for v, x in images.items()}
-    offsets_flat = np_out[Keys.OFFSET_TACTILE_WINDOWS].reshape(b, n_off * HISTORY, *TACTILE_FRAME)
+    offsets_flat = np_out[Keys.OFFSET_TACTILE_WINDOWS].reshape(b, n_off * HISTORY, *frame)
     task_ids = np.empty(b, dtype=np.int64)
     instructions = []
     for i, (e, t) in enumerate(zip(episodes, starts)):

@@ -6,11 +6,17 @@ tasks (the default task-id order), ``registered_tasks()`` every registered task,
 the valid settings of each. A task of your own is a ``Task`` subclass in any file, registered with
 ``register_task`` (see ``docs/envs.md``).
 """
-from retouch_rl.envs.gl_backend import BACKEND as GL_BACKEND  # first: before anything imports mujoco
-
 from retouch_rl.envs.config import CONTROL_DT, SimConfig  # noqa: E402
+from retouch_rl.envs.gl_backend import BACKEND as GL_BACKEND  # noqa: F401  first: before anything imports mujoco
 from retouch_rl.envs.task import (  # noqa: E402
-    SETTINGS, TASKS, Task, TaskStatus, _register_gym_id, load_task_modules, register_task, registered_tasks,
+    SETTINGS,
+    TASKS,
+    Task,
+    TaskStatus,
+    _register_gym_id,
+    load_task_modules,
+    register_task,
+    registered_tasks,
 )
 from retouch_rl.envs.torchrl_env import TactileHandTorchEnv, expert_policy, make_env  # noqa: E402
 

@@ -56,7 +56,7 @@ class SimConfig:
     def control_dt(self) -> float:
         return self.timestep * self.substeps
 
-    def validate(self) -> "SimConfig":
+    def validate(self) -> SimConfig:
         if self.timestep <= 0 or self.substeps < 1:
             raise ValueError(
                 f"SimConfig: timestep must be > 0 and substeps >= 1, got {self.timestep}, {self.substeps}"
@@ -68,7 +68,7 @@ class SimConfig:
         self.sensor.validate()
         return self
 
-    def with_(self, **kw) -> "SimConfig":
+    def with_(self, **kw) -> SimConfig:
         """A copy with some fields changed (unknown names raise ``TypeError``)."""
         return replace(self, **kw).validate()
 

@@ -13,11 +13,10 @@ of choices (``choices=True``).
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Iterator, Union
 
-Value = Union[float, tuple[float, ...]]
+Value = float | tuple[float, ...]
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,5 @@
-"""Headless offscreen rendering of named cameras (the backend is chosen in ``gl_backend.py``).
+"""Headless offscreen rendering of named cameras with ``mujoco.Renderer`` (the backend is chosen
+in ``gl_backend.py``).
 
 EGL is preferred, OSMesa the fallback when EGL's library is missing; a backend whose context
 cannot be created raises an error naming the other one. Shadows and multisampling are off in the
@@ -8,23 +9,41 @@ from __future__ import annotations
 
 import importlib
 
-from retouch_rl.envs.gl_backend import BACKEND, BACKENDS  # noqa: F401  (sets MUJOCO_GL first)
+from retouch_rl.envs.gl_backend import BACKEND, BACKENDS  # sets MUJOCO_GL before mujoco is imported
 
+# isort: split
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from mujoco.rendering.classic import gl_context  # noqa: E402
 
 from retouch_rl.schema import VIEWS  # noqa: E402
 
 
-def _make_context(width: int, height: int):
+def _bind_backend() -> None:
+    """Make ``mujoco.Renderer`` create ``BACKEND``'s context.
+
+    ``mujoco`` binds its context class from ``MUJOCO_GL`` when it is first imported. A program
+    that imported it before ``retouch_rl.envs`` set the variable got the display-bound GLFW one;
+    re-running mujoco's own choice, now that the variable is set, gives the headless one.
+    """
+    if getattr(gl_context, "GLContext", None) is None or gl_context.GLContext.__module__ != f"mujoco.{BACKEND}":
+        importlib.reload(gl_context)
+
+
+def _make_renderer(model: mujoco.MjModel, size: int) -> mujoco.Renderer:
+    offscreen = min(model.vis.global_.offwidth, model.vis.global_.offheight)
+    if size > offscreen:
+        raise ValueError(f"renderer: image_size {size} exceeds the model's {offscreen} px offscreen buffer; "
+                         f"expected image_size <= {offscreen}")
+    _bind_backend()
     try:
-        ctx = importlib.import_module(f"mujoco.{BACKEND}").GLContext(width, height)
-        ctx.make_current()
-        return ctx, BACKEND
+        # No text is drawn, so the 100 % font atlas (the Renderer's default is 150 %) is enough;
+        # 2000 geoms hold a task scene with room to spare (the default 10000 only costs memory).
+        return mujoco.Renderer(model, size, size, max_geom=2000, font_scale=mujoco.mjtFontScale.mjFONTSCALE_100)
     except Exception as e:  # noqa: BLE001 - report any backend failure with the way out
         other = next(b for b in BACKENDS if b != BACKEND)
-        raise RuntimeError(f"headless rendering with {BACKEND} failed ({type(e).__name__}: {e}); "
-                           f"try MUJOCO_GL={other}") from e
+        raise RuntimeError(f"headless rendering with {BACKEND} failed ({type(e).__name__}: "
+                           f"{' '.join(str(e).split())}); try MUJOCO_GL={other}") from e
 
 
 class MultiViewRenderer:
@@ -34,44 +53,33 @@ class MultiViewRenderer:
         self.model = model
         self.size = int(size)
         self.views = tuple(views)
-        self.cam_ids = []
+        self._cams = []
         for v in self.views:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, v)
             if cid < 0:
                 raise ValueError(f"renderer: the model has no camera {v!r}; views must be among its cameras")
-            self.cam_ids.append(cid)
-        self._ctx, self.backend = _make_context(self.size, self.size)
-        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
-        self._scene = mujoco.MjvScene(model, maxgeom=2000)
-        self._opt = mujoco.MjvOption()
-        self._pert = mujoco.MjvPerturb()
-        self._cam = mujoco.MjvCamera()
-        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._rect = mujoco.MjrRect(0, 0, self.size, self.size)
-        self._buf = np.zeros((self.size, self.size, 3), dtype=np.uint8)
+            cam = mujoco.MjvCamera()  # one per view, so update_scene does not build one each frame
+            cam.type, cam.fixedcamid = mujoco.mjtCamera.mjCAMERA_FIXED, cid
+            self._cams.append(cam)
+        self._renderer = _make_renderer(model, self.size)
+        self.backend = BACKEND
 
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         """One image per view, ``(H, W, 3)`` uint8, top row first."""
-        self._ctx.make_current()
-        out = {}
-        for view, cid in zip(self.views, self.cam_ids):
-            self._cam.fixedcamid = cid
-            mujoco.mjv_updateScene(self.model, data, self._opt, self._pert, self._cam,
-                                   mujoco.mjtCatBit.mjCAT_ALL, self._scene)
-            mujoco.mjr_render(self._rect, self._scene, self._con)
-            mujoco.mjr_readPixels(self._buf, None, self._rect, self._con)
-            out[view] = np.flipud(self._buf).copy()
-        return out
+        if self._renderer is None:
+            raise RuntimeError("renderer: render() after close()")
+        frames = np.empty((len(self.views), self.size, self.size, 3), np.uint8)  # (V, H, W, 3)
+        for frame, cam in zip(frames, self._cams, strict=True):
+            self._renderer.update_scene(data, cam)
+            self._renderer.render(out=frame)  # writes straight into the frame, flipped top-first
+        return dict(zip(self.views, frames, strict=True))
 
     def close(self) -> None:
-        if self._ctx is not None:
-            # MjrContext.free deletes GL objects in the *current* context: make it ours, or a
-            # newer renderer's buffers (same ids) are freed and it renders black.
-            self._ctx.make_current()
-            self._con.free()
-            self._ctx.free()
-            self._ctx = None
+        # mujoco.Renderer frees its GL objects with its own context current, so closing one
+        # renderer leaves another one's buffers (same GL ids) alone.
+        if getattr(self, "_renderer", None) is not None:
+            self._renderer.close()
+            self._renderer = None
 
     def __del__(self):  # contexts are a finite resource in long test sessions
         try:

@@ -45,7 +45,7 @@ class SensorConfig:
     dead_fraction: float = 0.01
 
     @classmethod
-    def ideal(cls) -> "SensorConfig":
+    def ideal(cls) -> SensorConfig:
         """A perfect sensor: the true taxel forces, at once."""
         return cls(0.0, 0.0, 0.0, 0.0, float("inf"), 0, 0.0)
 
@@ -53,7 +53,7 @@ class SensorConfig:
     def is_ideal(self) -> bool:
         return self == SensorConfig.ideal()
 
-    def validate(self) -> "SensorConfig":
+    def validate(self) -> SensorConfig:
         for name, v in asdict(self).items():
             if not v >= 0:
                 raise ValueError(f"SensorConfig.{name}: expected >= 0, got {v}")
@@ -63,11 +63,11 @@ class SensorConfig:
             raise ValueError(f"SensorConfig.latency_frames: expected an integer, got {self.latency_frames}")
         return self
 
-    def with_(self, **kw) -> "SensorConfig":
+    def with_(self, **kw) -> SensorConfig:
         return replace(self, **kw).validate()
 
     @classmethod
-    def from_dict(cls, values) -> "SensorConfig":
+    def from_dict(cls, values) -> SensorConfig:
         """From a config node (Hydra's ``sensor`` group); unknown keys are named."""
         values = dict(values)
         unknown = sorted(set(values) - set(cls.__dataclass_fields__))

@@ -30,14 +30,14 @@ fingertip up).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import mujoco
 import numpy as np
 from numba import njit
 
-from retouch_rl.schema import FINGERS, TAXELS_PER_FINGER
 from retouch_rl.envs.spec_utils import FINGER_CONAFFINITY, FINGER_CONTYPE, mat_to_quat, quat_to_mat, set_contact
+from retouch_rl.schema import FINGERS, TAXELS_PER_FINGER
 
 PAD_RADIUS = 0.0095  # m, collision sphere of the fingertip pad
 SKIN_OFFSET = 0.0005  # m, taxel skin proud of the pad surface
@@ -48,7 +48,7 @@ def pad_name(finger: str) -> str:
     return f"{finger}_pad"
 
 
-@lru_cache(maxsize=None)
+@cache
 def _wedge_mesh_frame(scale: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Where MuJoCo re-centres the wedge mesh on compile: ``(mesh_pos, mesh_quat)``.
 

@@ -40,10 +40,10 @@ import pkgutil
 import sys
 import zlib
 from abc import ABC, abstractmethod
-from collections.abc import Mapping, Sequence
-from pathlib import Path
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar, Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -162,27 +162,27 @@ class Task(ABC):
 
     # ---- hooks ---------------------------------------------------------------------------------
     @abstractmethod
-    def build(self, spec: "mujoco.MjSpec", cfg: "SimConfig") -> None:
+    def build(self, spec: mujoco.MjSpec, cfg: SimConfig) -> None:
         """Add the task's objects to ``spec`` (world frame: table top at z = 0, robot at the origin)."""
 
-    def bind(self, sim: "TactileHandSim") -> None:
+    def bind(self, sim: TactileHandSim) -> None:  # noqa: B027  an optional hook, not an abstract one
         """Look up model ids after compile. Default: nothing."""
 
-    def reset(self, sim: "TactileHandSim", rng: np.random.Generator) -> None:
+    def reset(self, sim: TactileHandSim, rng: np.random.Generator) -> None:
         """Randomize the episode: what may be seen from ``rng``, the hidden properties from
         ``self.hidden_rng``. Subclasses call ``super().reset`` first."""
         self.status = TaskStatus()
         self._hidden = {}
 
-    def before_step(self, sim: "TactileHandSim") -> None:
+    def before_step(self, sim: TactileHandSim) -> None:  # noqa: B027  an optional hook
         """Called before each control step's physics (disturbances, dynamic lights). Default: nothing."""
 
     @abstractmethod
-    def evaluate(self, sim: "TactileHandSim") -> TaskStatus:
+    def evaluate(self, sim: TactileHandSim) -> TaskStatus:
         """Update and return the rubric status from the current sim state (use ``award``)."""
 
     @abstractmethod
-    def expert(self, sim: "TactileHandSim", blind: float | None = None) -> np.ndarray:
+    def expert(self, sim: TactileHandSim, blind: float | None = None) -> np.ndarray:
         """The scripted expert's ``(18,)`` absolute joint command at the current state.
 
         Closed loop: it must act sensibly from any reachable state (DAgger queries it on the

@@ -210,7 +210,7 @@ def _map(fn, items, workers: int, progress=None):
         return out
     with cf.ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         futures = [pool.submit(fn, x) for x in items]
-        for f in cf.as_completed(futures):
+        for _ in cf.as_completed(futures):
             if progress:
                 progress()
         return [f.result() for f in futures]

@@ -9,8 +9,12 @@ The 20 slots hold the future-tactile tokens of the ground truth (HAE) or the for
 ``Q~`` (FAE). The latents ``Z`` are the residual stream at the slot positions after ``align_layer``
 layers: the same space as the query embeddings, so a carried prefix can replace queries directly.
 
+The token counts come from the tactile layout: ``F`` fingers give ``2F`` observed tactile tokens
+and ``S = 4F`` slots (10 and 20 for the built-in five-finger hand).
+
 Shapes: context ``k``/``v`` ``(B, L, Hkv, Lc, hd)``, ``valid`` ``(B, Lc)``; chunk state ``(B, 18)``
-normalized; window ``(B, 10, 5, 120, 3)``; slots ``(B, S, D)``; ``x_t`` ``(B, 16, 18)``; ``t`` ``(B,)``.
+normalized; window ``(B, 10, F, N, 3)``; observed tactile ``(B, 2F, D)``; slots ``(B, S, D)``;
+``x_t`` ``(B, 16, 18)``; ``t`` ``(B,)``.
 """
 from __future__ import annotations
 
@@ -22,13 +26,14 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from retouch_rl.layout import TactileLayout
+from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.attention_mask import block_flags, block_mask, joint_mask
 from retouch_rl.modules.baselines import CurrentFrameState, FlatTactileEncoder, HistoryTokenEncoder
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.context_backbone import TransformerLayer
 from retouch_rl.modules.tactile_encoder import TactilePatchEncoder, TPEConfig
-from retouch_rl.schema import HORIZON, NUM_FINGERS, STATE_DIM, FORCE_AXES
+from retouch_rl.modules.taxel_normalization import TaxelNormalization
+from retouch_rl.schema import FORCE_AXES, HORIZON, STATE_DIM
 
 
 def time_embedding(t: torch.Tensor, dim: int, min_period: float = 4e-3, max_period: float = 4.0) -> torch.Tensor:
@@ -48,7 +53,7 @@ def tpe_config(cfg: PolicyConfig) -> TPEConfig:
     return TPEConfig.preset(cfg.tpe_preset, dim=cfg.expert_dim, theta_c=cfg.theta_c)
 
 
-def make_tactile_encoder(cfg: PolicyConfig, layout: TactileLayout | None) -> nn.Module | None:
+def make_tactile_encoder(cfg: PolicyConfig, layout: TactileLayout | None) -> TaxelNormalization | None:
     """The tactile encoder of one expert, by variant."""
     kind = cfg.switches.tactile
     tpe_cfg = tpe_config(cfg)
@@ -66,7 +71,7 @@ def make_tactile_encoder(cfg: PolicyConfig, layout: TactileLayout | None) -> nn.
 @dataclass
 class ExpertPass:
     """What one pass of an expert returns. ``velocity`` ``(B, 16, 18)`` or None; ``latents``
-    ``(B, S, D)`` (slot states after ``align_layer`` layers); ``aux`` ``(B, 16, 15)`` or None."""
+    ``(B, S, D)`` (slot states after ``align_layer`` layers); ``aux`` ``(B, 16, 3F)`` or None."""
 
     velocity: torch.Tensor | None
     latents: torch.Tensor
@@ -79,12 +84,14 @@ class ActionExpert(nn.Module):
     def __init__(self, cfg: PolicyConfig, layout: TactileLayout | None = None, foresight_queries: bool = True) -> None:
         super().__init__()
         self.cfg, d = cfg, cfg.expert_dim
+        layout = layout if layout is not None else builtin_layout()
+        self.num_fingers = layout.num_fingers
         self.tactile = make_tactile_encoder(cfg, layout)
         kind = cfg.switches.tactile
-        self.num_observed = {"tpe": 2 * NUM_FINGERS, "flat": 2 * NUM_FINGERS, "history_token": 1}.get(kind, 0)
-        state_in = STATE_DIM + (self.tactile.dim if kind == "state" else 0)
+        self.num_observed = {"tpe": 2 * self.num_fingers, "flat": 2 * self.num_fingers, "history_token": 1}.get(kind, 0)
+        state_in = STATE_DIM + (self.tactile.dim if isinstance(self.tactile, CurrentFrameState) else 0)
         self.state_proj = nn.Linear(state_in, d)
-        self.num_slots = cfg.num_slots
+        self.num_slots = cfg.slots_for(self.num_fingers)
         self.queries = nn.Parameter(torch.randn(self.num_slots, d) * 0.02) if foresight_queries and self.num_slots else None
         self.action_in = nn.Linear(STATE_DIM, d)
         self.action_time = nn.Sequential(nn.Linear(d + cfg.time_embed_dim, d), nn.SiLU(), nn.Linear(d, d))
@@ -92,7 +99,7 @@ class ActionExpert(nn.Module):
         self.num_aux = cfg.switches.aux_force_queries
         if self.num_aux:
             self.aux_queries = nn.Parameter(torch.randn(self.num_aux, d) * 0.02)
-            self.aux_head = nn.Linear(d, NUM_FINGERS * FORCE_AXES)
+            self.aux_head = nn.Linear(d, self.num_fingers * FORCE_AXES)
         self.layers = nn.ModuleList(
             TransformerLayer(d, cfg.expert_heads, cfg.kv_heads, cfg.head_dim, cfg.expert_mlp, cfg.norm_eps)
             for _ in range(cfg.num_layers)
@@ -123,15 +130,36 @@ class ActionExpert(nn.Module):
         aux = self.num_aux if with_aux else 0
         return block_flags((1 + self.num_observed, True), (self.num_slots, True), (HORIZON, True), (aux, True))
 
+    @property
+    def tactile_method(self) -> str | None:
+        """The encoder method that reads the observed window (None without touch)."""
+        return {"none": None, "state": "forward"}.get(self.cfg.switches.tactile, "observed_tokens")
+
+    def encode_tactile(self, window: torch.Tensor | None) -> torch.Tensor | None:
+        """The observed window's part of the prefix: ``(B, 10, F, N, 3) ->`` ``(B, 2F, D)`` tokens
+        (``tpe``, ``flat``), ``(B, 1, D)`` (``history_token``), ``(B, F*N*3)`` state features
+        (``state``), or None without touch."""
+        method = self.tactile_method
+        return None if method is None else getattr(self.tactile, method)(window)
+
     def prefix_tokens(self, state: torch.Tensor, window: torch.Tensor | None, slots: torch.Tensor | None) -> torch.Tensor:
-        """``[s_k, observed tactile, slots]``: ``(B, 18), (B, 10, 5, 120, 3), (B, S, D) -> (B, Np, D)``."""
-        kind = self.cfg.switches.tactile
-        if kind == "state":
-            state = torch.cat([state, self.tactile(window)], dim=-1)
+        """``[s_k, observed tactile, slots]``: ``(B, 18), (B, 10, F, N, 3), (B, S, D) -> (B, Np, D)``."""
+        return self.prefix_from_tactile(state, self.encode_tactile(window), slots)
+
+    def prefix_from_tactile(self, state: torch.Tensor, tactile: torch.Tensor | None,
+                            slots: torch.Tensor | None) -> torch.Tensor:
+        """``prefix_tokens`` with the window already encoded (``encode_tactile``)."""
+        reads_tactile = self.num_observed or self.cfg.switches.tactile == "state"
+        if reads_tactile and tactile is None:
+            raise ValueError(f"tactile_window: variant {self.cfg.variant!r} reads touch, got none")
+        if self.num_slots and slots is None:
+            raise ValueError(f"slots: expected ({self.num_slots}, {self.cfg.expert_dim}) queries or latents, got none")
+        if tactile is not None and self.cfg.switches.tactile == "state":
+            state = torch.cat([state, tactile], dim=-1)
         tokens = [self.state_proj(state)[:, None]]
-        if self.num_observed:
-            tokens.append(self.tactile.observed_tokens(window))
-        if self.num_slots:
+        if tactile is not None and self.num_observed:
+            tokens.append(tactile)
+        if slots is not None and self.num_slots:
             tokens.append(slots)
         return torch.cat(tokens, dim=1)
 

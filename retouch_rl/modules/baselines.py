@@ -16,27 +16,8 @@ from torch import nn
 
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.tactile_encoder import TactilePatchEncoder, TPEConfig
+from retouch_rl.modules.taxel_normalization import TaxelNormalization
 from retouch_rl.schema import FORCE_AXES, HISTORY, Keys, check_tensor
-
-
-class TaxelNormalization(nn.Module):
-    """Per-axis taxel statistics as buffers, with the same ``set_normalization`` as the TPE."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.register_buffer("taxel_mean", torch.zeros(FORCE_AXES))
-        self.register_buffer("taxel_std", torch.ones(FORCE_AXES))
-
-    def set_normalization(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        std = torch.as_tensor(std, dtype=torch.float32)
-        check_tensor("taxel_std", std, (FORCE_AXES,), batch_dims=0)
-        if (std <= 0).any():
-            raise ValueError(f"taxel_std: every axis must be > 0, got {std.tolist()}")
-        self.taxel_mean.copy_(check_tensor("taxel_mean", torch.as_tensor(mean, dtype=torch.float32), (FORCE_AXES,)))
-        self.taxel_std.copy_(std)
-
-    def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.taxel_mean) / self.taxel_std
 
 
 class FlatTactileEncoder(TactilePatchEncoder):
@@ -48,7 +29,7 @@ class FlatTactileEncoder(TactilePatchEncoder):
     def __init__(self, cfg: TPEConfig, layout: TactileLayout | None = None, hidden: int = 128) -> None:
         super().__init__(cfg, layout)
         # The patch descriptor path is what this ablation removes.
-        self.descriptor_mlp = self.finger_embedding = self.patch_embedding = self.pool_score = None
+        self.descriptor_mlp = self.finger_embedding = self.patch_embedding = self.pool_score = None  # type: ignore[assignment]
         f, n, c = self.frame_shape
         self.flat_mlp = nn.Sequential(nn.Linear(f * n * c, hidden), nn.SiLU(), nn.Linear(hidden, f * cfg.dim))
 

@@ -9,13 +9,12 @@ Gemma-like context, a 1024-wide 18-layer expert with 8 heads, alignment at layer
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT, VIEWS
 
-NUM_SLOTS = (HORIZON // SEGMENT) * NUM_FINGERS  # 20 future-tactile / foresight-query tokens
-NUM_OBSERVED = 2 * NUM_FINGERS  # 10 observed tactile tokens: 5 pooled history + 5 current
 VISION = ("patch", "keypoints")
 ACTIONS = ("absolute", "delta")  # chunk representation: joint targets, or targets minus the chunk-start state
 
@@ -116,7 +115,7 @@ class PolicyConfig:
 
     def __post_init__(self) -> None:
         self.views = tuple(self.views)
-        self.time_beta = tuple(self.time_beta)
+        self.time_beta = (float(self.time_beta[0]), float(self.time_beta[1]))
         self.tasks = tuple(self.tasks)
         self.validate()
 
@@ -124,10 +123,15 @@ class PolicyConfig:
     def switches(self) -> VariantSwitches:
         return VARIANTS[self.variant]
 
+    def slots_for(self, num_fingers: int) -> int:
+        """Foresight-query / future-tactile tokens of a hand: one per finger per 4-step segment of
+        the horizon (20 for five fingers), 0 for variants without them."""
+        return (HORIZON // SEGMENT) * num_fingers if self.switches.foresight else 0
+
     @property
     def num_slots(self) -> int:
-        """Foresight-query / future-tactile tokens (20), 0 for variants without them."""
-        return NUM_SLOTS if self.switches.foresight else 0
+        """``slots_for`` the built-in five-finger hand; a policy's own count is ``ReTouchPolicy.num_slots``."""
+        return self.slots_for(NUM_FINGERS)
 
     @property
     def task_names(self) -> tuple[str, ...]:
@@ -192,17 +196,17 @@ class PolicyConfig:
 
     # --- presets and Hydra -------------------------------------------------------------------
     @classmethod
-    def preset(cls, name: str, **overrides: Any) -> "PolicyConfig":
+    def preset(cls, name: str, **overrides: Any) -> PolicyConfig:
         """The named size preset (``tiny``, ``small``, ``paper``) with optional field overrides."""
         if name not in PRESETS:
             raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {name!r}")
         return dataclasses.replace(PRESETS[name], **overrides)
 
     @classmethod
-    def from_dict(cls, model: Mapping[str, Any], variant: Mapping[str, Any] | str | None = None) -> "PolicyConfig":
+    def from_dict(cls, model: Mapping[str, Any], variant: Mapping[str, Any] | str | None = None) -> PolicyConfig:
         """Build from a Hydra ``model`` group node (all fields) and a ``variant`` node (``name``)."""
         fields = {f.name for f in dataclasses.fields(cls)}
-        values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(model).items()}
+        values: dict[str, Any] = {k: (tuple(v) if isinstance(v, list) else v) for k, v in dict(model).items()}
         unknown = set(values) - fields
         if unknown:
             raise ValueError(f"model: unknown PolicyConfig fields {sorted(unknown)}")
@@ -211,7 +215,7 @@ class PolicyConfig:
         return cls(**values)
 
     @classmethod
-    def from_stored(cls, values: Mapping[str, Any]) -> "PolicyConfig":
+    def from_stored(cls, values: Mapping[str, Any]) -> PolicyConfig:
         """Rebuild the config saved with a checkpoint or export (``to_dict``). One saved before the
         ``actions`` field existed modelled absolute joint targets."""
         return cls(**{"actions": "absolute", **values})
@@ -224,6 +228,7 @@ class PolicyConfig:
                 if not (k == "tasks" and not v)}
 
 
+# The size presets, the one source of Hydra's ``model`` group (registered by ``retouch_rl.configs``).
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(
         name="tiny", actions="absolute", image_size=32, patch_size=16, max_text_bytes=32, text_patch=4,
@@ -238,4 +243,10 @@ PRESETS: dict[str, PolicyConfig] = {
         expert_dim=1024, expert_heads=8, expert_mlp=4096, tpe_preset="paper", flat_hidden=1024,
         align_layer=12, projector_dim=1024, time_embed_dim=1024,
     ),
+}
+
+PRESET_NOTES = {
+    "tiny": "for tests: about 0.14M parameters, 32x32 images",
+    "small": "the CPU default: a heavy context (384 wide, 3 x 144 patches) and a light 128-wide expert",
+    "paper": "pi0's shapes: 2048-wide 18-layer context, 1024-wide 18-layer experts, alignment at layer 12",
 }

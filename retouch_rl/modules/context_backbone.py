@@ -18,7 +18,8 @@ Cache layout (``Keys.CONTEXT``, a sub-TensorDict with batch size ``(B,)``):
 """
 from __future__ import annotations
 
-from typing import Mapping, Protocol, Sequence, runtime_checkable
+from collections.abc import Mapping, Sequence
+from typing import Protocol, cast, runtime_checkable
 
 import torch
 import torch.nn.functional as F
@@ -195,7 +196,8 @@ class ScratchContextBackbone(TensorDictModuleBase):
             x, (k, v) = layer(x, mask)
             ks.append(k)
             vs.append(v)
-        _, k, v = self.layers[-1].kv(x)  # the last layer's outputs are never read
+        last = cast(TransformerLayer, self.layers[-1])
+        _, k, v = last.kv(x)  # the last layer's outputs are never read
         ks.append(k)
         vs.append(v)
         return TensorDict({"k": torch.stack(ks, 1), "v": torch.stack(vs, 1), "valid": valid}, batch_size=[batch])

@@ -10,9 +10,11 @@ Every function is shape-agnostic over trailing dims; ``t`` is ``(B,)``.
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
+
+from retouch_rl.modules.masked_mean import masked_mean
 
 
 def sample_noise(shape, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
@@ -65,10 +67,7 @@ def flow_matching_loss(
     Averaged over supervised elements; zero (with a gradient path) when nothing is supervised.
     """
     err = (velocity - target).pow(2)
-    if mask is None:
-        return err.mean()
-    m = mask.to(err.dtype)[..., None].expand_as(err)
-    return (err * m).sum() / m.sum().clamp_min(1.0)
+    return err.mean() if mask is None else masked_mean(err, mask)
 
 
 def euler_sample(

@@ -12,7 +12,7 @@ Two options, chosen by ``PolicyConfig.vision``; both map ``images[view]`` ``(B, 
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 import torch.nn.functional as F

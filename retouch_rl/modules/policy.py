@@ -1,10 +1,15 @@
 """The ReTouch policy: context backbone -> action experts -> refinement operator [SPEC 3-5].
 
 ``ReTouchPolicy`` holds the backbone, the deployed FAE and, for training only, the HAE and the
-alignment projector. Inference is two calls, carried through the TensorDict under ``Keys.POLICY``:
+alignment projector. Inference is two calls, carried through the TensorDict under ``Keys.POLICY``, each a
+``TensorDictSequential`` of the steps in ``policy_steps.py`` (``ReTouchPolicy.steps``):
 
-- ``full_pass(td)``: backbone (once per chunk, cached as ``Keys.CONTEXT``) + FAE at offset 0;
-- ``refine(td, offset)``: FAE only, with the newest tactile window and the carried latents.
+- ``full_pass(td)``: TPE -> backbone (once per chunk, cached as ``Keys.CONTEXT``) -> FAE at offset 0;
+- ``refine(td, offset)``: TPE -> refinement operator (FAE only), with the newest tactile window and
+  the carried latents.
+
+The token counts follow the tactile layout (``F`` fingers, ``N`` taxels each): windows are
+``(B, 10, F, N, 3)``, latents ``(B, 4F, D)``.
 
 Normalization: actions and proprio are normalized with dataset statistics held as buffers;
 ``Keys.CHUNK`` is always denormalized (absolute joint commands, rad). ``Keys.CHUNK_STATE`` is the raw
@@ -15,28 +20,30 @@ its measured angle, so both are resolved finely. The training losses live in ``o
 """
 from __future__ import annotations
 
-import json
-import warnings
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
-from safetensors.torch import save_file
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from retouch_rl.atomic import atomic_path
-from retouch_rl.integrity import IntegrityError, load_state_checked, read_safetensors, seal_json, verify_json
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.action_expert import ActionExpert
 from retouch_rl.modules.configuration import PolicyConfig
-from retouch_rl.modules.context_backbone import ContextBackbone, ScratchContextBackbone, instruction_strings
+from retouch_rl.modules.context_backbone import ContextBackbone, ScratchContextBackbone
 from retouch_rl.modules.flow_matching import sample_noise
-from retouch_rl.modules.refinement import RefinementOperator, offsets_tensor, refine_chunk
-from retouch_rl.schema import HISTORY, HORIZON, REFINE_OFFSETS, STATE_DIM, TACTILE_FRAME, Keys, check_tensor
+from retouch_rl.modules.policy_export import export_deployable, load_deployable
+from retouch_rl.modules.policy_steps import INTERMEDIATE_KEYS, build_steps, encode_context
+from retouch_rl.modules.refinement import RefinementOperator, offsets_tensor
+from retouch_rl.modules.tactile_encoder import TactilePatchEncoder
+from retouch_rl.modules.taxel_normalization import TaxelNormalization
+from retouch_rl.schema import HISTORY, HORIZON, REFINE_OFFSETS, STATE_DIM, STD_FLOOR, Keys, check_tensor, tactile_frame
 
-STD_FLOOR = 1e-4  # joints that never move in the demos keep a finite scale
+# The inputs full_pass/refine read, by name: what ``set_keys`` may rename (the carried state keeps its keys).
+INPUT_KEYS = {"images": Keys.IMAGES, "instruction": Keys.INSTRUCTION, "task_id": Keys.TASK_ID,
+              "proprio": Keys.PROPRIO, "tactile_window": Keys.TACTILE_WINDOW}
 
 
 def _mean_std(stats: Any, name: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -66,6 +73,8 @@ class ReTouchPolicy(TensorDictModuleBase):
 
     ``deploy=True`` builds only what deployment needs (backbone + FAE), as ``load_deployable`` does.
     ``backbone`` may be any object following ``ContextBackbone`` (e.g. a pretrained pi0 adapter).
+    ``layout`` is the hand: its finger and taxel counts set every tactile shape and token count.
+    ``steps``/``pipelines`` expose the TensorDict composition; ``set_keys`` renames the inputs.
     """
 
     def __init__(
@@ -77,9 +86,8 @@ class ReTouchPolicy(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         self.cfg = cfg = cfg if cfg is not None else PolicyConfig.preset("small")
-        self.in_keys = [(Keys.IMAGES, v) for v in cfg.views] + [
-            Keys.INSTRUCTION, Keys.TASK_ID, Keys.PROPRIO, Keys.TACTILE_WINDOW, Keys.NOISE,
-        ]
+        self._keys = dict(INPUT_KEYS)
+        self.in_keys = self._input_keys()
         self.out_keys = [Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS, Keys.CHUNK]
         self.layout = layout if layout is not None else builtin_layout()
         self.backbone = backbone if backbone is not None else ScratchContextBackbone(cfg)
@@ -95,6 +103,63 @@ class ReTouchPolicy(TensorDictModuleBase):
             self.register_buffer(f"{name}_std", torch.ones(STATE_DIM))
         if cfg.actions == "delta":  # 1 on the joints modelled as deltas (set with the statistics)
             self.register_buffer("delta_mask", torch.ones(STATE_DIM))
+        self._compose()
+
+    def _compose(self) -> None:
+        # Not submodules: the steps share the modules above, so the state_dict keys stay theirs.
+        self.__dict__["_steps"], self.__dict__["_pipelines"] = build_steps(self, self._keys)
+
+    def _input_keys(self) -> list:
+        k = self._keys
+        images = (k["images"],) if isinstance(k["images"], str) else tuple(k["images"])
+        return [(*images, v) for v in self.cfg.views] + [
+            k["instruction"], k["task_id"], k["proprio"], k["tactile_window"], Keys.NOISE,
+        ]
+
+    def set_keys(self, **keys) -> ReTouchPolicy:
+        """Read the inputs of ``full_pass``/``refine`` under other keys, by name (``INPUT_KEYS``):
+        ``images`` (the views go below it), ``instruction``, ``task_id``, ``proprio``, ``tactile_window``.
+        The carried state keeps its keys under ``Keys.POLICY``; ``encode_context`` and the training
+        loss read our names (the loss renames a batch in TorchRL's names itself). Returns ``self``."""
+        unknown = sorted(set(keys) - set(INPUT_KEYS))
+        if unknown:
+            raise ValueError(f"set_keys: unknown inputs {unknown}; expected some of {sorted(INPUT_KEYS)}")
+        self._keys.update(keys)
+        self.in_keys = self._input_keys()
+        self._compose()
+        return self
+
+    def use_torchrl_vla_keys(self) -> ReTouchPolicy:
+        """``set_keys`` with TorchRL's VLA names (``retouch_rl/vla_keys.py``) for the inputs that have
+        one: ``("observation", "state")``, ``("observation", "image")``, ``language_instruction``; so
+        a TorchRL VLA TensorDict is fed directly."""
+        from retouch_rl.vla_keys import TORCHRL_VLA_KEYS
+
+        return self.set_keys(**{name: TORCHRL_VLA_KEYS[key] for name, key in INPUT_KEYS.items() if key in TORCHRL_VLA_KEYS})
+
+    @property
+    def steps(self) -> dict[str, TensorDictModuleBase | None]:
+        """The TensorDict steps ``full_pass`` and ``refine`` compose (``policy_steps.py``), by name:
+        ``tactile`` (None without touch), ``context``, ``foresight``, ``refine``, ``one_shot``
+        (refine with the latents kept). They share this policy's parameters and statistics."""
+        return dict(self._steps)
+
+    @property
+    def pipelines(self) -> dict[str, TensorDictModuleBase]:
+        """The ``TensorDictSequential`` behind ``full_pass`` (``"full_pass"``) and ``refine``
+        (``"refine"``; ``"one_shot"`` with ``update_latents=False``), without the input checks;
+        run alone, they leave the intermediates (tactile tokens, offset) in the TensorDict."""
+        return dict(self._pipelines)
+
+    @property
+    def tactile_frame(self) -> tuple[int, int, int]:
+        """``(F, N, 3)``: one tactile frame of this policy's layout."""
+        return tactile_frame(self.layout)
+
+    @property
+    def num_slots(self) -> int:
+        """Foresight-query / latent tokens: 4 segments x the layout's fingers (0 without foresight)."""
+        return self.fae.num_slots
 
     def _check_backbone(self) -> None:
         b, c = self.backbone, self.cfg
@@ -133,7 +198,7 @@ class ReTouchPolicy(TensorDictModuleBase):
             for enc in self.tactile_encoders():
                 enc.set_normalization(mean, std.clamp_min(STD_FLOOR))
 
-    def tactile_encoders(self) -> list[nn.Module]:
+    def tactile_encoders(self) -> list[TaxelNormalization]:
         """Each expert's own tactile encoder (for freezing, pretrained loading, statistics)."""
         return [e.tactile for e in (self.fae, self.hae) if e is not None and e.tactile is not None]
 
@@ -141,11 +206,12 @@ class ReTouchPolicy(TensorDictModuleBase):
         """Initialize both experts' TPE copies from stage-1 weights (``TPEPretrainLoss.export_encoder``),
         after checking the sha256 in its header (a file without one, e.g. from
         ``TactilePatchEncoder.save``, loads with a warning)."""
-        for enc in self.tactile_encoders():
-            if not hasattr(enc, "load_pretrained") or self.cfg.switches.tactile != "tpe":
-                raise ValueError(f"variant {self.cfg.variant!r}: has no Tactile-Patch Encoder to load")
-        for enc in self.tactile_encoders():
-            enc.load_pretrained(path)
+        encoders = self.tactile_encoders()
+        if self.cfg.switches.tactile != "tpe" or not all(isinstance(e, TactilePatchEncoder) for e in encoders):
+            raise ValueError(f"variant {self.cfg.variant!r}: has no Tactile-Patch Encoder to load")
+        for enc in encoders:
+            if isinstance(enc, TactilePatchEncoder):  # always, after the check above
+                enc.load_pretrained(path)
 
     def normalize_state(self, proprio: torch.Tensor) -> torch.Tensor:
         return (proprio - self.proprio_mean) / self.proprio_std
@@ -166,17 +232,7 @@ class ReTouchPolicy(TensorDictModuleBase):
     # --- inputs -----------------------------------------------------------------------------------
     def encode_context(self, td: TensorDict, validate: bool = True) -> TensorDict:
         """Backbone pass: the per-layer K/V cache of ``td``'s images and instruction/task id."""
-        images = {}
-        for view in self.cfg.views:
-            if validate and (Keys.IMAGES, view) not in td.keys(True):
-                raise ValueError(f"images: missing ({Keys.IMAGES!r}, {view!r}), expected (B, H, W, 3) uint8")
-            images[view] = td.get((Keys.IMAGES, view))
-        batch = td.batch_size[0]
-        texts = instruction_strings(td.get(Keys.INSTRUCTION, None), batch)
-        task_id = td.get(Keys.TASK_ID, None)
-        if texts is None and task_id is None:
-            raise ValueError(f"td: needs {Keys.INSTRUCTION!r} (B strings) or {Keys.TASK_ID!r} (B,)")
-        return self.backbone.encode(images, texts, task_id)
+        return encode_context(self.backbone, self.cfg.views, td, validate)
 
     def _proprio(self, td: TensorDict, key=Keys.PROPRIO, validate: bool = True) -> torch.Tensor:
         x = td.get(key)
@@ -187,9 +243,11 @@ class ReTouchPolicy(TensorDictModuleBase):
             return None
         if not validate:
             return td.get(key)
+        frame = self.tactile_frame
         if key not in td.keys(True):
-            raise ValueError(f"{key}: missing, expected (B, {HISTORY}, {', '.join(map(str, TACTILE_FRAME))})")
-        return check_tensor(str(key), td.get(key), (HISTORY, *TACTILE_FRAME), batch_dims=1)
+            raise ValueError(f"{key}: missing, expected (B, {HISTORY}, {', '.join(map(str, frame))}) for layout "
+                             f"{self.layout.name!r}")
+        return check_tensor(str(key), td.get(key), (HISTORY, *frame), batch_dims=1)
 
     # --- inference --------------------------------------------------------------------------------
     def full_pass(self, td: TensorDict, generator: torch.Generator | None = None, *, validate: bool = True) -> TensorDict:
@@ -203,24 +261,16 @@ class ReTouchPolicy(TensorDictModuleBase):
 
     def _full_pass(self, td: TensorDict, generator, validate: bool) -> TensorDict:
         batch = td.batch_size[0]
-        proprio = self._proprio(td, validate=validate)
-        context = self.encode_context(td, validate)
+        proprio = self._proprio(td, self._keys["proprio"], validate)
+        if validate:
+            self._window(td, self._keys["tactile_window"])
         noise = td.get(Keys.NOISE, None)
         if noise is None:
             noise = sample_noise((batch, HORIZON, STATE_DIM), generator).to(proprio.device)
         if validate:
             check_tensor(str(Keys.NOISE), noise, (HORIZON, STATE_DIM), batch_dims=1)
-        offset = offsets_tensor(0, batch)
-        latents, chunk = refine_chunk(
-            self.fae, context, self.normalize_state(proprio), self._window(td, validate=validate), None, offset, noise,
-            self.cfg.flow_steps,
-        )
-        td.set(Keys.CONTEXT, context)
-        td.set(Keys.CHUNK_STATE, proprio)
         td.set(Keys.NOISE, noise)
-        td.set(Keys.LATENTS, latents)
-        td.set(Keys.CHUNK, self.denormalize_actions(chunk, proprio))
-        return td
+        return self._run("full_pass", td)
 
     def forward(self, td: TensorDict) -> TensorDict:
         """Same as ``full_pass`` (the start of a chunk)."""
@@ -244,19 +294,22 @@ class ReTouchPolicy(TensorDictModuleBase):
             for key in (Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE, Keys.LATENTS):
                 if key not in keys:
                     raise ValueError(f"{key}: missing; call full_pass first (refine reads the carried policy state)")
-        raw_state = self._proprio(td, Keys.CHUNK_STATE, validate)
-        state = self.normalize_state(raw_state)
-        latents, chunk = refine_chunk(
-            self.fae, td.get(Keys.CONTEXT), state, self._window(td, validate=validate), td.get(Keys.LATENTS),
-            offsets_tensor(offset, batch), td.get(Keys.NOISE), self.cfg.flow_steps, update,
-        )
-        td.set(Keys.LATENTS, latents)
-        td.set(Keys.CHUNK, self.denormalize_actions(chunk, raw_state))
-        return td
+            self._proprio(td, Keys.CHUNK_STATE)
+            self._window(td, self._keys["tactile_window"])
+        return self._run("refine" if update else "one_shot", td.set(Keys.OFFSET, offsets_tensor(offset, batch)))
+
+    def _run(self, name: str, td: TensorDict) -> TensorDict:
+        """One of ``pipelines`` on ``td``, in place; the steps' intermediates never stay in ``td``."""
+        try:
+            return self._pipelines[name](td)
+        finally:
+            for key in INTERMEDIATE_KEYS:
+                if key in td.keys(True):
+                    td.del_(key)
 
     def refinement_operator(self) -> RefinementOperator:
         """The FAE-only refinement operator as a tensor-level module (normalized units)."""
-        return RefinementOperator(self.fae, self.cfg.flow_steps)
+        return self._steps["refine"].operator
 
     # --- carried state for a TorchRL collector -----------------------------------------------------
     def state_spec(self, batch_size: int | tuple[int, ...] = ()):
@@ -276,7 +329,7 @@ class ReTouchPolicy(TensorDictModuleBase):
             context=context,
             chunk_state=Unbounded(shape=(*bs, STATE_DIM)),
             noise=Unbounded(shape=(*bs, HORIZON, STATE_DIM)),
-            latents=Unbounded(shape=(*bs, c.num_slots, c.expert_dim)),
+            latents=Unbounded(shape=(*bs, self.num_slots, c.expert_dim)),
             chunk=Unbounded(shape=(*bs, HORIZON, STATE_DIM)),
             shape=bs,
         )
@@ -288,64 +341,32 @@ class ReTouchPolicy(TensorDictModuleBase):
 
         return TensorDictPrimer(self.state_spec(batch_size), reset_key="_reset", expand_specs=None)
 
-    # --- deployable export -------------------------------------------------------------------------
+    # --- deployable export (policy_export.py) --------------------------------------------------------
     def export_deployable(self, path: str | Path) -> Path:
         """Write backbone + FAE + statistics (no HAE, no projector) to ``path/`` as
         ``model.safetensors`` + ``config.json``, each atomically; ``config.json`` is written last and
         carries the weights file's sha256 and its own (``integrity.seal_json``), so a kill between the
         two, or any later change, is refused by ``load_deployable``."""
-        if not isinstance(self.backbone, ScratchContextBackbone):
-            raise ValueError("export_deployable: only the built-in backbone is exported; save an adapter's weights itself")
-        path = Path(path)
-        path.mkdir(parents=True, exist_ok=True)
-        keep = ("backbone.", "fae.", "action_", "proprio_", "delta_mask")
-        tensors = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items() if k.startswith(keep)}
-        meta = {
-            "config": self.cfg.to_dict(),
-            "layout": self.layout.name,
-            "layout_fingerprint": self.layout.fingerprint(),
-            "layout_spec": self.layout.to_dict(),  # the hand travels with the weights
-        }
-        _atomic(path / "model.safetensors", lambda tmp: save_file(tensors, tmp))
-        meta = seal_json(meta, {"model.safetensors": path / "model.safetensors"})
-        _atomic(path / "config.json", lambda tmp: Path(tmp).write_text(json.dumps(meta, indent=2, sort_keys=True)))
-        return path
+        return export_deployable(self, path)
 
     @classmethod
-    def load_deployable(cls, path: str | Path, layout: TactileLayout | None = None) -> "ReTouchPolicy":
+    def load_deployable(cls, path: str | Path, layout: TactileLayout | None = None) -> ReTouchPolicy:
         """Rebuild the deploy-only policy written by ``export_deployable`` (no pickle is loaded).
 
         Both files are checked against the sha256 ``config.json`` carries (an export written before
         checksums loads with a warning); every failure is one ``ValueError`` naming the file. The
         tactile layout is the one stored in the export unless ``layout`` is given (it must match).
         """
-        path = Path(path)
-        meta_path, weights_path = path / "config.json", path / "model.safetensors"
-        meta = _read_export_meta(meta_path)
-        if not verify_json(meta, meta_path, path):
-            warnings.warn(f"{meta_path}: no sha256 (an export written before checksums); loaded unverified",
-                          stacklevel=2)
-        try:
-            stored_layout = TactileLayout.from_dict(meta["layout_spec"]) if "layout_spec" in meta else builtin_layout()
-            cfg = PolicyConfig.from_stored(meta["config"])
-            fingerprint = meta["layout_fingerprint"]
-        except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"{meta_path}: not a policy export's config ({type(e).__name__}: {e})") from e
-        layout = layout if layout is not None else stored_layout
-        if fingerprint != layout.fingerprint():
-            raise ValueError(f"{meta_path}: the export's tactile layout differs from the given one "
-                             f"({stored_layout.difference(layout)})")
-        tensors, _ = read_safetensors(weights_path)
-        policy = cls(cfg, layout, deploy=True)
-        load_state_checked(policy, tensors, weights_path)
-        return policy.eval()
+        return load_deployable(cls, path, layout)
 
 
-def example_inputs(cfg: PolicyConfig, batch: int = 1, seed: int = 0) -> TensorDict:
+def example_inputs(cfg: PolicyConfig, batch: int = 1, seed: int = 0, layout: TactileLayout | None = None) -> TensorDict:
     """A random ``(B,)`` batch with every key ``full_pass`` and ``ReTouchLoss`` read (smoke tests, benchmarks).
 
-    Taxel forces are in [0, 2) N, so some exceed the contact threshold; images are uint8 noise.
+    Taxel forces are in [0, 2) N, so some exceed the contact threshold; images are uint8 noise. The
+    tactile shapes are ``layout``'s hand (the built-in one by default).
     """
+    frame = tactile_frame(layout)
     g = torch.Generator().manual_seed(seed)
     s = cfg.image_size
     images = {v: torch.randint(0, 256, (batch, s, s, 3), dtype=torch.uint8, generator=g) for v in cfg.views}
@@ -353,11 +374,11 @@ def example_inputs(cfg: PolicyConfig, batch: int = 1, seed: int = 0) -> TensorDi
     td[Keys.PROPRIO] = torch.randn(batch, STATE_DIM, generator=g)
     td[Keys.TASK_ID] = torch.randint(0, cfg.num_tasks, (batch,), generator=g)
     td.set_non_tensor(Keys.INSTRUCTION, "Press the pipette button with the thumb")
-    td[Keys.TACTILE_WINDOW] = torch.rand(batch, HISTORY, *TACTILE_FRAME, generator=g) * 2
+    td[Keys.TACTILE_WINDOW] = torch.rand(batch, HISTORY, *frame, generator=g) * 2
     td[Keys.ACTION_CHUNK] = torch.randn(batch, HORIZON, STATE_DIM, generator=g)
     td[Keys.ACTION_MASK] = torch.ones(batch, HORIZON, dtype=torch.bool)
-    td[Keys.FUTURE_TACTILE] = torch.rand(batch, HORIZON, *TACTILE_FRAME, generator=g) * 2
-    td[Keys.OFFSET_TACTILE_WINDOWS] = torch.rand(batch, len(REFINE_OFFSETS), HISTORY, *TACTILE_FRAME, generator=g) * 2
+    td[Keys.FUTURE_TACTILE] = torch.rand(batch, HORIZON, *frame, generator=g) * 2
+    td[Keys.OFFSET_TACTILE_WINDOWS] = torch.rand(batch, len(REFINE_OFFSETS), HISTORY, *frame, generator=g) * 2
     return td
 
 
@@ -369,21 +390,3 @@ def _batched(td: TensorDict, fn) -> TensorDict:
         out = fn(td.unsqueeze(0))
         return td.update(out.squeeze(0))
     raise ValueError(f"td: expected batch_size () or (B,), got {tuple(td.batch_size)}")
-
-
-def _read_export_meta(path: Path) -> dict:
-    """An export's ``config.json`` as a dict; a missing or malformed file is named."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file; expected a policy export folder (config.json + model.safetensors)")
-    try:
-        meta = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise IntegrityError(f"{path}: not valid JSON ({e})") from e
-    if not isinstance(meta, dict):
-        raise IntegrityError(f"{path}: expected a JSON object, got {type(meta).__name__}")
-    return meta
-
-
-def _atomic(path: Path, write) -> None:
-    with atomic_path(path, sole_writer=True) as tmp:  # a killed export's temp file goes first
-        write(str(tmp))

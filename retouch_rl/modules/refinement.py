@@ -1,8 +1,8 @@
 """The refinement operator: FAE-only re-prediction of latents and chunk inside one chunk [SPEC 5].
 
 At offset ``o`` the queries are ``Q~ = M * sg(Z_prev) + (1 - M) * Q_fore`` (``build_queries``), where
-``M`` keeps the latent prefix of the elapsed segments: ``o // 4 * 5`` tokens (offset 4: 5, 8: 10,
-12: 15; offset 0: none). The FAE then re-predicts the latents from the newest tactile window and
+``M`` keeps the latent prefix of the elapsed segments: ``o // 4 * F`` tokens for ``F`` fingers (five
+fingers: offset 4: 5, 8: 10, 12: 15; offset 0: none). The FAE then re-predicts the latents from the newest tactile window and
 regenerates the whole chunk, aligned with the chunk start.
 
 Because the directional mask keeps every prefix token (state, observed tactile, queries) blind to the
@@ -11,6 +11,8 @@ runs the prefix once, caches its per-layer keys/values next to the context's, an
 steps over the 16 action tokens only.
 """
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict
@@ -32,18 +34,21 @@ def offsets_tensor(offset: int | torch.Tensor, batch: int) -> torch.Tensor:
     return o
 
 
-def carried_prefix_length(offset: torch.Tensor) -> torch.Tensor:
-    """Latent tokens carried at each offset: one segment (5 finger tokens) per 4 elapsed steps."""
-    return offset // SEGMENT * NUM_FINGERS
+def carried_prefix_length(offset: torch.Tensor, num_fingers: int = NUM_FINGERS) -> torch.Tensor:
+    """Latent tokens carried at each offset: one segment (a token per finger) per 4 elapsed steps."""
+    return offset // SEGMENT * num_fingers
 
 
 def build_queries(queries: torch.Tensor, latents: torch.Tensor | None, offset: torch.Tensor) -> torch.Tensor:
-    """``Q~ = M * sg(Z_prev) + (1 - M) * Q_fore``: ``(S, D), (B, S, D) | None, (B,) -> (B, S, D)``."""
+    """``Q~ = M * sg(Z_prev) + (1 - M) * Q_fore``: ``(S, D), (B, S, D) | None, (B,) -> (B, S, D)``.
+
+    The slots are segment-major, ``S = (16 / 4) * F``, so the finger count is ``S`` per segment."""
     batch = offset.shape[0]
     q = queries.expand(batch, -1, -1)
     if latents is None:
         return q
-    m = (torch.arange(q.shape[1], device=q.device) < carried_prefix_length(offset).to(q.device)[:, None])
+    fingers = q.shape[1] // (HORIZON // SEGMENT)
+    m = (torch.arange(q.shape[1], device=q.device) < carried_prefix_length(offset, fingers).to(q.device)[:, None])
     return torch.where(m[..., None], latents.detach(), q)
 
 
@@ -64,26 +69,60 @@ def refine_chunk(
     ``update_latents=False`` keeps ``latents`` fixed (all slots carry them) and only regenerates the
     actions: the one-shot diagnostic and the ``fixed_latents`` ablation.
     """
-    if fae.num_slots == 0:
-        slots = None
-    elif update_latents or latents is None:
-        slots = build_queries(fae.queries, latents, offset)
-    else:
-        slots = latents.detach()
-    prefix = fae.prefix_tokens(state, window, slots)
-    new_latents, cache = fae.encode_prefix(context, prefix)
-    valid = context["valid"]
-    chunk = euler_sample(lambda x, t: fae.cached_velocity(cache, valid, x, t), noise, steps)
+    return refine_from_tactile(fae, context, state, fae.encode_tactile(window), latents, offset, noise, steps,
+                               update_latents)
+
+
+def refine_from_tactile(
+    fae: ActionExpert,
+    context: TensorDict,
+    state: torch.Tensor,
+    tactile: torch.Tensor | None,
+    latents: torch.Tensor | None,
+    offset: torch.Tensor,
+    noise: torch.Tensor,
+    steps: int,
+    update_latents: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``refine_chunk`` after the tactile encoder: ``tactile`` is ``fae.encode_tactile(window)``."""
+    new_latents, velocity = velocity_from_tactile(fae, context, state, tactile, latents, offset, update_latents)
+    chunk = euler_sample(velocity, noise, steps)
     if not update_latents and latents is not None:
         new_latents = latents
     return new_latents, chunk
 
 
+def velocity_from_tactile(
+    fae: ActionExpert,
+    context: TensorDict,
+    state: torch.Tensor,
+    tactile: torch.Tensor | None,
+    latents: torch.Tensor | None,
+    offset: torch.Tensor,
+    update_latents: bool = True,
+) -> tuple[torch.Tensor, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
+    """The FAE's latents ``(B, S, D)`` at ``offset`` and its velocity ``v(x_t (B, 16, 18), t (B,))``
+    over the cached prefix: what ``refine_from_tactile`` integrates, for samplers of their own (RTC's
+    guided one)."""
+    if fae.num_slots == 0:
+        slots = None
+    elif not update_latents and latents is not None:
+        slots = latents.detach()
+    elif fae.queries is None:
+        raise ValueError("refine: the expert has no foresight queries (refinement runs the FAE, not the HAE)")
+    else:
+        slots = build_queries(fae.queries, latents, offset)
+    new_latents, cache = fae.encode_prefix(context, fae.prefix_from_tactile(state, tactile, slots))
+    valid = context["valid"]
+    return new_latents, lambda x, t: fae.cached_velocity(cache, valid, x, t)
+
+
 class RefinementOperator(nn.Module):
     """``refine_chunk`` as a module over the FAE (shares its parameters), in normalized units.
 
-    ``forward(context, state (B, 18) normalized, window (B, 10, 5, 120, 3), latents (B, S, D) | None,
-    offset int | (B,), noise (B, 16, 18), update_latents=True) -> (latents (B, S, D), chunk (B, 16, 18))``.
+    ``forward(context, state (B, 18) normalized, window (B, 10, F, N, 3), latents (B, S, D) | None,
+    offset int | (B,), noise (B, 16, 18), update_latents=True) -> (latents (B, S, D), chunk (B, 16, 18))``;
+    ``from_tactile`` takes the encoded window (``fae.encode_tactile``) in its place.
     ``ReTouchPolicy.refine`` is the TensorDict-level call, with (de)normalization.
     """
 
@@ -92,5 +131,8 @@ class RefinementOperator(nn.Module):
         self.fae, self.steps = fae, steps
 
     def forward(self, context, state, window, latents, offset, noise, update_latents: bool = True):
+        return self.from_tactile(context, state, self.fae.encode_tactile(window), latents, offset, noise, update_latents)
+
+    def from_tactile(self, context, state, tactile, latents, offset, noise, update_latents: bool = True):
         offset = offsets_tensor(offset, state.shape[0])
-        return refine_chunk(self.fae, context, state, window, latents, offset, noise, self.steps, update_latents)
+        return refine_from_tactile(self.fae, context, state, tactile, latents, offset, noise, self.steps, update_latents)

@@ -32,6 +32,7 @@ from retouch_rl.atomic import atomic_path
 from retouch_rl.integrity import DIGEST_KEY, load_state_checked, read_verified_safetensors, safetensors_digest
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.tactile_descriptors import DESCRIPTOR_DIM, PatchStatistics, patch_statistics
+from retouch_rl.modules.taxel_normalization import TaxelNormalization
 from retouch_rl.schema import FORCE_AXES, HISTORY, HORIZON, SEGMENT, Keys, check_tensor
 
 _PRESETS = {
@@ -65,7 +66,7 @@ class TPEConfig:
     validate: bool = True  # check shapes and finiteness of every input
 
     @classmethod
-    def preset(cls, name: str, **overrides) -> "TPEConfig":
+    def preset(cls, name: str, **overrides) -> TPEConfig:
         """``tiny`` (tests), ``small`` (CPU default) or ``paper`` (8 -> 256 -> 1024)."""
         if name not in _PRESETS:
             raise ValueError(f"TPEConfig.preset: unknown preset {name!r}; expected one of {sorted(_PRESETS)}")
@@ -85,8 +86,10 @@ class TPEConfig:
         return self.horizon // self.segment
 
 
-class TactilePatchEncoder(nn.Module):
+class TactilePatchEncoder(TaxelNormalization):
     """Structured tactile patch features: one token per finger per frame (see module docstring)."""
+
+    patch_masks: torch.Tensor
 
     def __init__(self, cfg: TPEConfig | None = None, layout: TactileLayout | None = None) -> None:
         super().__init__()
@@ -94,8 +97,6 @@ class TactilePatchEncoder(nn.Module):
         self.layout = layout = layout if layout is not None else builtin_layout()
         F, P, D = layout.num_fingers, layout.num_patches, cfg.dim
         self.register_buffer("patch_masks", layout.patch_masks().float(), persistent=False)  # (F, P, N)
-        self.register_buffer("taxel_mean", torch.zeros(FORCE_AXES))
-        self.register_buffer("taxel_std", torch.ones(FORCE_AXES))
 
         self.descriptor_mlp = nn.Sequential(
             nn.Linear(DESCRIPTOR_DIM, cfg.hidden), nn.SiLU(), nn.Linear(cfg.hidden, D)
@@ -122,25 +123,11 @@ class TactilePatchEncoder(nn.Module):
     def num_future_tokens(self) -> int:
         return self.cfg.num_segments * self.layout.num_fingers
 
-    # ---- normalization ---------------------------------------------------------------------------
-    def set_normalization(self, mean: torch.Tensor, std: torch.Tensor) -> None:
-        """Store training-set per-axis taxel statistics, ``mean`` and ``std`` of shape (3,)."""
-        mean = check_tensor("taxel_mean", torch.as_tensor(mean, dtype=torch.float32), (FORCE_AXES,), batch_dims=0)
-        std = check_tensor("taxel_std", torch.as_tensor(std, dtype=torch.float32), (FORCE_AXES,), batch_dims=0)
-        if (std <= 0).any():
-            raise ValueError(f"taxel_std: every axis must be > 0, got {std.tolist()}")
-        self.taxel_mean.copy_(mean)
-        self.taxel_std.copy_(std)
-
-    def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        """Per-axis normalization: ``(..., 3) -> (..., 3)``."""
-        return (x - self.taxel_mean) / self.taxel_std
-
     # ---- one frame -> one token per finger -------------------------------------------------------
     def embed_patches(self, descriptor: torch.Tensor) -> torch.Tensor:
         """``h_p``: ``(..., F, P, 8) -> (..., F, P, D)``."""
         h = self.descriptor_mlp(descriptor)
-        identity = 0.0  # finger + patch embeddings, summed on the small (F, P, D) table first
+        identity: torch.Tensor | float = 0.0  # finger + patch embeddings, summed on the small (F, P, D) table first
         if self.finger_embedding is not None:
             identity = identity + self.finger_embedding[:, None, :]
         if self.patch_embedding is not None:
@@ -218,7 +205,7 @@ class TactilePatchEncoder(nn.Module):
             save_file(tensors, tmp, metadata=metadata)
         return path
 
-    def load_pretrained(self, path: str | Path) -> "TactilePatchEncoder":
+    def load_pretrained(self, path: str | Path) -> TactilePatchEncoder:
         """Load weights written by ``save`` (or by ``TPEPretrainLoss.export_encoder``).
 
         The sha256 in the header is checked (a file without one loads with a warning); the layout

@@ -24,22 +24,22 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
+from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 
 from retouch_rl.modules.baselines import force_targets
 from retouch_rl.modules.flow_matching import flow_matching_loss, interpolate, sample_noise, sample_time, velocity_target
+from retouch_rl.modules.masked_mean import masked_mean
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.modules.refinement import build_queries, carried_prefix_length
-from retouch_rl.schema import HORIZON, REFINE_OFFSETS, STATE_DIM, TACTILE_FRAME, Keys, check_tensor
+from retouch_rl.schema import HORIZON, REFINE_OFFSETS, STATE_DIM, Keys, check_tensor
+from retouch_rl.vla_keys import from_torchrl_vla, uses_torchrl_vla
 
 
 def cosine_distance(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """Mean ``1 - cos`` over tokens: ``(B, S, D), (B, S, D), (B, S) bool | None -> ()``."""
     d = 1.0 - F.cosine_similarity(pred, target, dim=-1)
-    if mask is None:
-        return d.mean()
-    m = mask.to(d.dtype)
-    return (d * m).sum() / m.sum().clamp_min(1.0)
+    return d.mean() if mask is None else masked_mean(d, mask)
 
 
 def hold_last_valid(actions: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -60,16 +60,23 @@ class ReTouchLoss(LossModule):
     ``tactile_window`` ``(B, 10, 5, 120, 3)``, ``action_chunk`` ``(B, 16, 18)``, ``action_mask``
     ``(B, 16)``, ``future_tactile`` ``(B, 16, 5, 120, 3)``, ``offset_tactile_windows``
     ``(B, 3, 10, 5, 120, 3)``. ``seed`` fixes the noise, flow times and offsets drawn.
+
+    A batch in TorchRL's VLA names (``retouch_rl/vla_keys.py``: ``("observation", "state")``,
+    ``("vla_action", "chunk")``, ``action_is_pad`` ...) gives the same loss as the same batch in ours.
+    ``set_keys(action_mask=..., ...)`` renames the entries of our convention that the loss reads.
     """
 
     @dataclass
     class _AcceptedKeys:
-        action_chunk = Keys.ACTION_CHUNK
-        action_mask = Keys.ACTION_MASK
-        proprio = Keys.PROPRIO
-        tactile_window = Keys.TACTILE_WINDOW
-        future_tactile = Keys.FUTURE_TACTILE
-        offset_tactile_windows = Keys.OFFSET_TACTILE_WINDOWS
+        """The batch entries the loss reads, renamed by ``set_keys`` (annotated: ``set_keys`` only
+        accepts dataclass fields)."""
+
+        action_chunk: NestedKey = Keys.ACTION_CHUNK
+        action_mask: NestedKey = Keys.ACTION_MASK
+        proprio: NestedKey = Keys.PROPRIO
+        tactile_window: NestedKey = Keys.TACTILE_WINDOW
+        future_tactile: NestedKey = Keys.FUTURE_TACTILE
+        offset_tactile_windows: NestedKey = Keys.OFFSET_TACTILE_WINDOWS
 
     default_keys = _AcceptedKeys
 
@@ -93,6 +100,10 @@ class ReTouchLoss(LossModule):
         return check_tensor(str(key), td.get(key), shape, batch_dims=1)
 
     def forward(self, td: TensorDict) -> TensorDict:
+        if uses_torchrl_vla(td):
+            # The policy reads our names, so a batch in TorchRL's (data.key_names=torchrl) is read through a
+            # renamed shallow copy; the caller's batch keeps its names.
+            td = from_torchrl_vla(td.copy())
         p, cfg, sw = self.policy, self.policy.cfg, self.policy.cfg.switches
         batch, dev = td.batch_size[0], p.action_mean.device
         mask = self._get(td, "action_mask", (HORIZON,)).bool()
@@ -103,7 +114,7 @@ class ReTouchLoss(LossModule):
             # Only the experts' state input is perturbed (a delta chunk keeps its exact origin), to
             # weaken the shortcut from the arm's position to its goal (docs/learning.md, section 2).
             state = state + self.state_noise * sample_noise(state.shape, self.state_generator).to(dev)
-        window = self._get(td, "tactile_window", (10, *TACTILE_FRAME)) if p.uses_tactile else None
+        window = self._get(td, "tactile_window", (10, *p.tactile_frame)) if p.uses_tactile else None
         context = p.encode_context(td)
 
         noise = sample_noise(actions.shape, self.generator).to(dev)
@@ -118,7 +129,7 @@ class ReTouchLoss(LossModule):
 
         hind_latents = None
         if sw.foresight:
-            future = self._get(td, "future_tactile", (HORIZON, *TACTILE_FRAME))
+            future = self._get(td, "future_tactile", (HORIZON, *p.tactile_frame))
             hind = p.hae(context, state, window, p.hae.tactile.future_tokens(future), x_t, t)
             hind_latents = hind.latents.detach()  # sg(Z^hid): alignment never trains the HAE
             out["loss_act_hid"] = flow_matching_loss(hind.velocity, target, mask)
@@ -132,9 +143,9 @@ class ReTouchLoss(LossModule):
         if sw.update:
             out["loss_update"] = self._update_loss(td, context, state, fore.latents, hind_latents, x_t, t, target, mask)
         if sw.aux_force_queries:
-            future = self._get(td, "future_tactile", (HORIZON, *TACTILE_FRAME))
+            future = self._get(td, "future_tactile", (HORIZON, *p.tactile_frame))
             err = (fore.aux - force_targets(future, p.fae.tactile)).pow(2).mean(-1)
-            out["loss_aux_force"] = cfg.aux_force_weight * (err * mask).sum() / mask.sum().clamp_min(1)
+            out["loss_aux_force"] = cfg.aux_force_weight * masked_mean(err, mask)
         return TensorDict(out, batch_size=[])
 
     def _update_loss(self, td, context, state, latents0, hind_latents, x_t, t, target, mask) -> torch.Tensor:
@@ -145,7 +156,7 @@ class ReTouchLoss(LossModule):
         offset = torch.as_tensor(REFINE_OFFSETS, device=state.device)[pick]
         window = None
         if p.uses_tactile:
-            windows = self._get(td, "offset_tactile_windows", (len(REFINE_OFFSETS), 10, *TACTILE_FRAME))
+            windows = self._get(td, "offset_tactile_windows", (len(REFINE_OFFSETS), 10, *p.tactile_frame))
             window = windows[torch.arange(batch, device=state.device), pick]  # T_{t+o}
         slots = None
         if p.fae.num_slots:
@@ -155,6 +166,6 @@ class ReTouchLoss(LossModule):
         suffix = torch.arange(HORIZON, device=state.device)[None] >= offset[:, None]
         loss = flow_matching_loss(upd.velocity, target, mask & suffix)
         if hind_latents is not None and cfg.switches.refine_latents:
-            fresh = torch.arange(p.fae.num_slots, device=state.device)[None] >= carried_prefix_length(offset)[:, None]
+            fresh = torch.arange(p.fae.num_slots, device=state.device)[None] >= carried_prefix_length(offset, p.fae.num_fingers)[:, None]
             loss = loss + cfg.lambda_align * cosine_distance(p.projector(upd.latents), hind_latents, fresh)
         return loss

@@ -24,6 +24,7 @@ from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
 from retouch_rl.layout import TactileLayout
+from retouch_rl.modules.masked_mean import masked_mean
 from retouch_rl.modules.tactile_descriptors import PatchStatistics
 from retouch_rl.modules.tactile_encoder import TactilePatchEncoder, TPEConfig
 from retouch_rl.objectives.tactile_diagnostics import tactile_diagnostics
@@ -53,7 +54,7 @@ class TPEPretrainConfig:
             raise ValueError(f"TPEPretrainConfig.heads: expected one of {HEADS}, got {self.heads!r}")
 
     @classmethod
-    def single_head(cls, **overrides) -> "TPEPretrainConfig":
+    def single_head(cls, **overrides) -> TPEPretrainConfig:
         """The force-only ablation of the paper's App. C.2."""
         return cls(**{"heads": "single_head", "weight_distribution": 0.0, "weight_contact": 0.0,
                       "balanced_force": False, **overrides})
@@ -112,12 +113,6 @@ class TPEHeads(nn.Module):
         return PatchPredictions(force, self.contact(z), self.distribution(z))
 
 
-def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values`` where ``mask``; 0 (with gradient) when the mask is empty."""
-    mask = mask.to(values.dtype)
-    return (values * mask).sum() / mask.sum().clamp_min(1.0)
-
-
 class TPEPretrainLoss(LossModule):
     """Stage-1 loss: returns ``loss_distribution``, ``loss_contact`` and ``loss_force`` (three-head) or
     ``loss_force`` alone (single-head), already weighted, plus the unweighted force terms for logging.
@@ -147,7 +142,7 @@ class TPEPretrainLoss(LossModule):
     @classmethod
     def build(
         cls, tpe_cfg: TPEConfig, cfg: TPEPretrainConfig | None = None, layout: TactileLayout | None = None
-    ) -> "TPEPretrainLoss":
+    ) -> TPEPretrainLoss:
         """A fresh encoder gated with the pretraining ``theta_c`` (0.5), and its heads."""
         cfg = cfg if cfg is not None else TPEPretrainConfig()
         return cls(TactilePatchEncoder(dataclasses.replace(tpe_cfg, theta_c=cfg.theta_c), layout), cfg)
@@ -175,11 +170,11 @@ class TPEPretrainLoss(LossModule):
             return {"loss_force": F.smooth_l1_loss(pred, targets.force, beta=beta)}
         active = targets.active
         terms = {
-            "force_active": _masked_mean(F.smooth_l1_loss(pred, targets.force, beta=beta, reduction="none").mean(-1), active),
-            "force_magnitude": _masked_mean(
+            "force_active": masked_mean(F.smooth_l1_loss(pred, targets.force, beta=beta, reduction="none").mean(-1), active),
+            "force_magnitude": masked_mean(
                 F.smooth_l1_loss(pred.norm(dim=-1), targets.force.norm(dim=-1), beta=beta, reduction="none"), active
             ),
-            "force_inactive": _masked_mean(
+            "force_inactive": masked_mean(
                 F.smooth_l1_loss(pred, torch.zeros_like(pred), beta=beta, reduction="none").mean(-1), ~active
             ),
         }

@@ -1,6 +1,6 @@
 """Collect scripted-expert demonstrations into a dataset folder (keeps successful episodes only).
 
-``retouch-rl collect task=<name|all> episodes=N setting=standard out=<dir> [collector=auto workers=auto]``
+``retouch-rl collect task=<name|all> episodes=N setting=standard out_dir=<dir> [collector=auto workers=auto]``
 
 ``episodes`` is the number of successful demonstrations wanted per task. The experts run in the
 real MuJoCo envs through ``retouch_rl.collectors.builders.make_collector`` (``collector=auto``:
@@ -27,13 +27,18 @@ from omegaconf import DictConfig
 from tqdm import tqdm
 
 from retouch_rl.collectors.builders import (
-    FINITE_KINDS, CollectorConfig, EnvConfig, make_collector, resolve_collector, segments,
+    FINITE_KINDS,
+    CollectorConfig,
+    EnvConfig,
+    make_collector,
+    resolve_collector,
+    segments,
 )
 from retouch_rl.data import EpisodeWriter, finalize_dataset
 from retouch_rl.data import format as fmt
 from retouch_rl.data.dataset import read_episode_json
-from retouch_rl.envs.sensor import SensorConfig
 from retouch_rl.envs.config import SimConfig
+from retouch_rl.envs.sensor import SensorConfig
 from retouch_rl.layout import builtin_layout
 from retouch_rl.schema import VIEWS, Keys
 from retouch_rl.training.runtime import check_float, check_int, resolve_run_dir, setting_params
@@ -77,8 +82,8 @@ def collector_choice(cfg: DictConfig) -> tuple[str, int]:
 
 
 def dataset_folder(cfg: DictConfig) -> Path:
-    """``out``, else ``demos/`` in the run folder (the run folder itself holds Hydra's ``.hydra/``)."""
-    return Path(str(cfg.out)) if cfg.get("out") else resolve_run_dir(cfg, "collect") / "demos"
+    """``out_dir``, else ``demos/`` in the run folder (the run folder itself holds Hydra's ``.hydra/``)."""
+    return Path(str(cfg.out_dir)) if cfg.get("out_dir") else resolve_run_dir(cfg, "collect") / "demos"
 
 
 def check_config(cfg: DictConfig) -> list[str]:
@@ -187,7 +192,8 @@ class TrajectoryCutter:
 
 
 def collect_task(cfg: DictConfig, writer: EpisodeWriter, task: str, state: dict, bar: tqdm) -> dict:
-    from retouch_rl.envs.task import task_id as task_index, task_setting_params
+    from retouch_rl.envs.task import task_id as task_index
+    from retouch_rl.envs.task import task_setting_params
 
     key = f"{task}/{cfg.setting}"
     params = task_setting_params(setting_params(cfg), task)

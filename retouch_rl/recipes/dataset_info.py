@@ -1,6 +1,6 @@
 """Print a dataset's tasks, episode counts, steps, bytes on disk, split sizes and statistics.
 
-``retouch-rl dataset-info dir=<dataset folder> [verify=true]``: ``verify`` also checks that episode
+``retouch-rl dataset-info data.dir=<dataset folder> [verify=true]``: ``verify`` also checks that episode
 folders hold no unknown file, every stored file's crc32 and every taxel/action/proprio value for
 NaN (a full read of the dataset).
 """
@@ -11,6 +11,7 @@ from collections import Counter
 from omegaconf import DictConfig
 
 from retouch_rl.data import DemoDataset
+from retouch_rl.training.runtime import check_data_dir
 
 
 def _vec(x, n: int = 6) -> str:
@@ -50,9 +51,7 @@ def describe(ds: DemoDataset) -> str:
 
 
 def main(cfg: DictConfig) -> None:
-    if not cfg.get("dir"):
-        raise ValueError("dir: expected a dataset folder, e.g. dir=data/xht_sim")
-    ds = DemoDataset(cfg.dir)
+    ds = DemoDataset(check_data_dir(cfg.data.dir))
     if cfg.verify:
         ds.verify()
     print(describe(ds))

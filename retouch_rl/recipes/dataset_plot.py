@@ -1,6 +1,6 @@
 """Plot per-task tactile force per finger over time, with contact-onset marks, as PNG files.
 
-``retouch-rl dataset-plot dir=<dataset folder> out=<folder> episodes_per_task=3``: one figure per
+``retouch-rl dataset-plot data.dir=<dataset folder> out_dir=<folder> episodes_per_task=3``: one figure per
 task, one panel per episode, the norm of each finger's resultant force over time and a dashed line
 at the contact onset (first frame where any taxel's force norm exceeds 1.0, SPEC 8).
 """
@@ -13,6 +13,7 @@ from omegaconf import DictConfig
 
 from retouch_rl.data import DemoDataset
 from retouch_rl.data.contact import CONTACT_THRESHOLD, contact_onset, finger_force_norm
+from retouch_rl.training.runtime import check_data_dir
 
 
 def plot_task(ds: DemoDataset, task: str, episodes: list[int], path: Path, threshold: float) -> Path:
@@ -44,10 +45,9 @@ def plot_task(ds: DemoDataset, task: str, episodes: list[int], path: Path, thres
 
 
 def main(cfg: DictConfig) -> Path:
-    if not cfg.get("dir"):
-        raise ValueError("dir: expected a dataset folder, e.g. dir=data/xht_sim")
-    ds = DemoDataset(cfg.dir)
-    out = Path(cfg.out) if cfg.get("out") else Path(cfg.dir).with_name(Path(cfg.dir).name + "_plots")
+    root = check_data_dir(cfg.data.dir)
+    ds = DemoDataset(root)
+    out = Path(cfg.out_dir) if cfg.out_dir else root.with_name(root.name + "_plots")
     rng = np.random.default_rng(int(cfg.seed))
     written = []
     for task in ds.meta.tasks:

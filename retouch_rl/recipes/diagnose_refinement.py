@@ -1,6 +1,6 @@
 """Offline refinement diagnostic on held-out demos: One-shot vs ReTouch latents and actions (SPEC 8).
 
-``retouch-rl diagnose-refinement checkpoint=<train checkpoint> dataset=<demo folder>``
+``retouch-rl diagnose-refinement checkpoint=<train checkpoint> data.dir=<demo folder>``
 
 For held-out chunks, at offsets 4, 8 and 12 it compares
 
@@ -30,7 +30,7 @@ from retouch_rl.atomic import atomic_path, write_text_atomic
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.schema import HORIZON, REFINE_OFFSETS
-from retouch_rl.training.runtime import resolve_run_dir
+from retouch_rl.training.runtime import check_data_dir, resolve_run_dir
 from retouch_rl.training.validation import diagnose_batch
 
 CONTACT_ONSET_N = 1.0  # [SPEC 8]
@@ -147,11 +147,11 @@ def plot(results: dict, path: Path) -> Path:
 def main(cfg: DictConfig) -> Path:
     from retouch_rl.data import DemoDataset
 
-    if cfg.checkpoint is None or cfg.dataset is None:
-        raise ValueError("checkpoint= and dataset= are required, e.g. checkpoint=runs/train/<run>/checkpoints/last.pt")
+    if cfg.checkpoint is None:
+        raise ValueError("checkpoint: required, e.g. checkpoint=runs/train/<run>/checkpoints/last.pt")
     torch.manual_seed(int(cfg.seed))
     policy = load_policy(cfg.checkpoint, training=True)
-    dataset = DemoDataset(cfg.dataset)
+    dataset = DemoDataset(check_data_dir(cfg.data.dir))
     results = run_diagnostic(policy, dataset, offsets=tuple(cfg.offsets), batch_size=int(cfg.batch_size),
                              stride=int(cfg.stride), max_chunks=cfg.max_chunks, seed=int(cfg.seed))
     text = table(results)

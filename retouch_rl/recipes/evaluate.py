@@ -43,13 +43,15 @@ def policy_factory(cfg: DictConfig):
         return expert_policy, "expert", None
     if cfg.checkpoint is None:
         raise ValueError("checkpoint: required with policy=retouch, e.g. checkpoint=runs/train/<run>/policy.safetensors")
-    make_schedule(str(cfg.schedule), cfg.offsets)  # a bad schedule fails before anything loads
+    options = OmegaConf.to_container(cfg.schedule_options) if cfg.get("schedule_options") else None
+    make_schedule(str(cfg.schedule), cfg.offsets, options)  # a bad schedule fails before anything loads
     model = load_policy(cfg.checkpoint)
     latency = latency_config(cfg.latency)
     offsets = tuple(cfg.offsets) if cfg.offsets is not None else None
 
     def make():
-        return MultiRatePolicy(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed))
+        return MultiRatePolicy(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed),
+                               schedule_options=options)
 
     make()  # validates variant vs schedule now, with a clear error
     return make, f"{model.cfg.variant}-{cfg.schedule}", model.cfg.task_names

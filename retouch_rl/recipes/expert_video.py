@@ -1,6 +1,6 @@
 """Write an mp4 of a scripted-expert rollout, with the tactile pads and the score over time.
 
-``retouch-rl expert-video task=ButtonPress [setting=standard seed=0 max_steps=1500 out=v.mp4]``:
+``retouch-rl expert-video task=ButtonPress [setting=standard seed=0 max_steps=1500 out_file=v.mp4]``:
 each frame shows the wrist/front/side views, a heat-map of the five pads' taxel forces, and the
 rubric credit so far as a curve (green once the task is complete).
 """
@@ -40,14 +40,14 @@ def rollout_frames(env: TactileHandEnv, seed: int, max_steps: int, every: int):
 def write_video(frames, out: Path, fps: int) -> dict:
     info: dict = {}
     with atomic_path(out) as tmp, imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1) as writer:
-        for frame, info in frames:
+        for frame, info in frames:  # noqa: B007  the last step's info is the episode's outcome
             writer.append_data(frame)
     return info
 
 
 def main(cfg: DictConfig) -> Path:
     name = f"expert_{cfg.task}_{cfg.setting}_seed{cfg.seed}.mp4"
-    out = Path(cfg.out) if cfg.out else resolve_run_dir(cfg, "expert_video") / name
+    out = Path(cfg.out_file) if cfg.out_file else resolve_run_dir(cfg, "expert_video") / name
     env = TactileHandEnv(cfg.task, cfg.setting, render=False, image_size=int(cfg.image_size))
     every = max(1, int(cfg.every))
     fps = max(1, round(1.0 / (env.control_dt * every)))

@@ -20,8 +20,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from retouch_rl.atomic import write_text_atomic
-from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.action_expert import tpe_config
+from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.objectives.tpe_pretraining import TPEPretrainConfig, TPEPretrainLoss
 from retouch_rl.schema import Keys
 from retouch_rl.training import distributed as D
@@ -31,7 +31,13 @@ from retouch_rl.training.logging import RunLogger, check_backends
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_patch_reconstruction
 from retouch_rl.training.runtime import (
-    check_int, check_loop_config, check_run_dir, resolve_run_dir, save_config, seed_everything, set_threads,
+    check_int,
+    check_loop_config,
+    check_run_dir,
+    resolve_run_dir,
+    save_config,
+    seed_everything,
+    set_threads,
 )
 from retouch_rl.training.tpe_frames import TPEFrameLoader
 from retouch_rl.training.trainer import LoopConfig, Trainer, load_for_resume

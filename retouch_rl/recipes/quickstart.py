@@ -77,7 +77,7 @@ def stage_overrides(cfg: DictConfig, out: Path) -> dict[str, list[str]]:
               f"model={cfg.preset}", f"model.image_size={cfg.image_size}", f"num_threads={cfg.num_threads}",
               *([f"model.patch_size={cfg.patch_size}"] if cfg.get("patch_size") else [])]
     return {
-        "collect": [f"task={cfg.task}", f"episodes={cfg.episodes}", f"out={demos}", f"image_size={cfg.image_size}",
+        "collect": [f"task={cfg.task}", f"episodes={cfg.episodes}", f"out_dir={demos}", f"image_size={cfg.image_size}",
                     f"workers={cfg.collect_workers}", f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}",
                     f"setting_params={params_override(cfg)}"],
         "pretrain_tpe": [f"data.dir={demos}", f"steps={cfg.tpe_steps}", f"out_dir={tpe}",

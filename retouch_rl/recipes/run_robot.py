@@ -18,9 +18,15 @@ from omegaconf import DictConfig, OmegaConf
 
 from retouch_rl.atomic import write_text_atomic
 from retouch_rl.collectors.latency import LATENCY_MODES, LATENCY_PRESETS, LatencyConfig
-from retouch_rl.collectors.schedules import make_schedule
+from retouch_rl.collectors.schedules import check_runtime, make_schedule
 from retouch_rl.training.runtime import (
-    check_choice, check_float, check_int, resolve_run_dir, save_config, set_threads, setting_params,
+    check_choice,
+    check_float,
+    check_int,
+    resolve_run_dir,
+    save_config,
+    set_threads,
+    setting_params,
 )
 
 ROBOTS = ("sim",)
@@ -56,7 +62,7 @@ def check_config(cfg: DictConfig) -> None:
                          f"{', '.join(SETTINGS[cfg.task])}")
     check_float(cfg, "seconds", 0.0, low_open=True)
     check_float(cfg, "connect_timeout", 0.0, low_open=True)
-    make_schedule(str(cfg.schedule), list(cfg.offsets) if cfg.offsets is not None else None)
+    check_runtime(make_schedule(str(cfg.schedule), list(cfg.offsets) if cfg.offsets is not None else None))
     latency_config(cfg.latency)
     for key in ("lockstep", "warmup"):
         check_choice(cfg, key, (True, False))

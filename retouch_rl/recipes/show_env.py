@@ -1,6 +1,6 @@
 """List a task setting's parameters; write a PNG of its three views and a tactile heat-map per finger.
 
-``retouch-rl show-env task=BottleGrasp [setting=pull seed=0 expert_steps=200 out=show.png]``:
+``retouch-rl show-env task=BottleGrasp [setting=pull seed=0 expert_steps=200 out_file=show.png]``:
 prints the setting's parameters (defaults, training and test ranges; pass ``setting_params`` to
 change them), resets the task with ``seed``, lets the scripted expert act for ``expert_steps``
 control steps (so the picture shows contact), then draws the wrist/front/side views and the five
@@ -84,7 +84,7 @@ def main(cfg: DictConfig) -> Path:
     if not cfg.image:
         return
     name = f"show_env_{cfg.task}_{cfg.setting}.png"
-    out = Path(cfg.out) if cfg.out else resolve_run_dir(cfg, "show_env") / name
+    out = Path(cfg.out_file) if cfg.out_file else resolve_run_dir(cfg, "show_env") / name
     given = OmegaConf.to_object(cfg.setting_params) if cfg.setting_params else None
     images, tactile, info = snapshot(cfg.task, cfg.setting, int(cfg.seed), int(cfg.expert_steps), int(cfg.image_size),
                                      given)

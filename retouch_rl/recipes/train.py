@@ -31,11 +31,17 @@ from retouch_rl.training.ema import EMA
 from retouch_rl.training.logging import RunLogger, check_backends
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_validation
-from retouch_rl.training.snapshots import keep_snapshot
 from retouch_rl.training.runtime import (
-    check_float, check_int, check_loop_config, check_run_dir, resolve_run_dir, save_config, seed_everything,
+    check_float,
+    check_int,
+    check_loop_config,
+    check_run_dir,
+    resolve_run_dir,
+    save_config,
+    seed_everything,
     set_threads,
 )
+from retouch_rl.training.snapshots import keep_snapshot
 from retouch_rl.training.trainer import LoopConfig, Trainer, load_for_resume
 from retouch_rl.training.validation import start_metrics, validation_metrics
 
@@ -138,7 +144,7 @@ def main(cfg: DictConfig) -> Path:
 def identity(policy: ReTouchPolicy, dataset) -> dict:
     """What a checkpoint must match to be resumed by this run (see ``load_checkpoint``)."""
     return {"model_config": plain(policy.cfg.to_dict()), "layout": dataset.layout.fingerprint(),
-            "split_id": dataset.split_id}
+            "split_id": dataset.split_id, "layout_spec": dataset.layout.to_dict()}
 
 
 def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPolicy, run_dir, logger: RunLogger,

@@ -23,8 +23,8 @@ The policy is anything with ``full_pass(td)``, ``refine(td, offset, update_laten
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
@@ -66,6 +66,7 @@ class RealtimeExecutor:
                 raise ValueError(f"policy: expected an object with a {name}() method, got {type(policy).__name__}")
         self.policy, self.robot, self.cfg = policy, robot, cfg
         self.schedule = S.make_schedule(cfg.schedule, cfg.offsets)
+        S.check_runtime(self.schedule)  # the execution baselines run in sim time only
         S.check_variant(self.schedule, policy_variant(policy))
         self.dt = float(robot.control_dt)
         self.budget_ms = {"full": cfg.latency.full_ms, "refine": cfg.latency.refine_ms}

@@ -37,7 +37,8 @@ def policy_metadata(policy: torch.nn.Module, max_bytes: int) -> dict:
     return {
         "type": "metadata", "protocol": wire.PROTOCOL, "variant": cfg.variant, "views": list(cfg.views),
         "image_size": cfg.image_size, "task_names": list(cfg.task_names), "uses_tactile": bool(policy.uses_tactile),
-        "horizon": HORIZON, "state_dim": STATE_DIM, "latents_shape": [cfg.num_slots, cfg.expert_dim],
+        "horizon": HORIZON, "state_dim": STATE_DIM, "latents_shape": [policy.num_slots, cfg.expert_dim],
+        "tactile_frame": list(policy.tactile_frame),
         "max_message_bytes": max_bytes,
     }
 
@@ -63,7 +64,8 @@ class Session:
         raise wire.WireError("type", f"type: expected full_pass, refine or reset, got {kind!r}")
 
     def _inputs(self, message: dict) -> TensorDict:
-        obs = wire.observation(message, self.policy.cfg.views, self.policy.uses_tactile)
+        obs = wire.observation(message, self.policy.cfg.views,
+                               self.policy.tactile_frame if self.policy.uses_tactile else None)
         td = TensorDict({Keys.PROPRIO: obs["proprio"][None]}, batch_size=[1])
         if "tactile_window" in obs:
             td.set(Keys.TACTILE_WINDOW, obs["tactile_window"][None])
@@ -101,8 +103,8 @@ class Session:
         td = self._inputs(message)
         for key in (Keys.CONTEXT, Keys.CHUNK_STATE, Keys.NOISE):  # set one by one: the stored state is never written
             td.set(key, self.state.get(key))
-        if self.policy.cfg.num_slots:
-            latents = wire.array_field(message, "latents", (self.policy.cfg.num_slots, self.policy.cfg.expert_dim),
+        if self.policy.num_slots:
+            latents = wire.array_field(message, "latents", (self.policy.num_slots, self.policy.cfg.expert_dim),
                                        "float32")
             td.set(Keys.LATENTS, latents[None].to(self.device))
         else:
@@ -194,7 +196,7 @@ class PolicyServer:
         finally:
             self._loop.close()
 
-    def start(self, timeout: float = 30.0) -> "PolicyServer":
+    def start(self, timeout: float = 30.0) -> PolicyServer:
         """Serve on a background thread; returns once the socket is bound."""
         self._thread = threading.Thread(target=self._run, name="policy-server-loop", daemon=True)
         self._thread.start()
@@ -210,7 +212,7 @@ class PolicyServer:
             self._thread.join(10)
         self._pool.shutdown(wait=True)
 
-    def __enter__(self) -> "PolicyServer":
+    def __enter__(self) -> PolicyServer:
         return self.start()
 
     def __exit__(self, *exc) -> None:

@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 import torch
 
-from retouch_rl.schema import HISTORY, HORIZON, STATE_DIM, TACTILE_FRAME, check_tensor
+from retouch_rl.schema import HISTORY, HORIZON, STATE_DIM, check_tensor
 
 PROTOCOL = 1
 ARRAY_EXT = 1
@@ -124,16 +124,17 @@ def array_field(message: dict, name: str, shape: tuple, dtype: str) -> torch.Ten
         raise WireError(name, str(e)) from None
 
 
-def observation(message: dict, views: tuple[str, ...], uses_tactile: bool) -> dict[str, Any]:
-    """The ``obs`` map of a request, checked: ``proprio`` (18,), ``tactile_window`` (10, 5, 120, 3)
-    (when the policy reads touch), ``images.<view>`` (H, W, 3) uint8, ``instruction`` or ``task_id``."""
+def observation(message: dict, views: tuple[str, ...], tactile_frame: tuple[int, ...] | None) -> dict[str, Any]:
+    """The ``obs`` map of a request, checked: ``proprio`` (18,), ``tactile_window`` ``(10, *tactile_frame)``,
+    e.g. (10, 5, 120, 3) (None: the policy reads no touch), ``images.<view>`` (H, W, 3) uint8, ``instruction``
+    or ``task_id``."""
     obs = message.get("obs")
     if not isinstance(obs, dict):
         raise WireError("obs", f"obs: missing, expected a map with proprio ({STATE_DIM},), tactile_window, images, "
                         "instruction/task_id")
     out: dict[str, Any] = {"proprio": array_field(obs, "proprio", (STATE_DIM,), "float32")}
-    if uses_tactile:
-        out["tactile_window"] = array_field(obs, "tactile_window", (HISTORY, *TACTILE_FRAME), "float32")
+    if tactile_frame is not None:
+        out["tactile_window"] = array_field(obs, "tactile_window", (HISTORY, *tactile_frame), "float32")
     images = obs.get("images")
     if not isinstance(images, dict):
         raise WireError("images", f"images: missing, expected a map {{view: (H, W, 3) uint8}} for views {list(views)}")

@@ -10,9 +10,9 @@ pass is due; that full pass must not queue behind it.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable
 
 import torch
 from tensordict import TensorDictBase

@@ -1,16 +1,19 @@
 """Dataset and loader set-up for the recipes, with the checks that must fail before any compute."""
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
 
 from retouch_rl.data.dataset import DemoDataset
+from retouch_rl.data.window_sampler import WindowLoader, check_key_convention, loader_from_config, make_window_loader
 from retouch_rl.data.windows import read_windows
-from retouch_rl.data.window_sampler import WindowLoader, loader_from_config, make_window_loader
 from retouch_rl.training.runtime import check_data_dir
 
 
 def open_dataset(data_cfg: Mapping[str, Any]) -> DemoDataset:
-    """Open ``data.dir`` and check both splits exist and are non-empty (reads only metadata)."""
+    """Open ``data.dir`` and check both splits exist and are non-empty (reads only metadata), and
+    ``data.key_names``, which is otherwise read only once the model is built."""
+    check_key_convention(data_cfg.get("key_names", "ours"))
     dataset = DemoDataset(check_data_dir(data_cfg.get("dir")))
     split = dataset.split
     for part in ("train", "test"):
@@ -44,6 +47,7 @@ def task_selection(dataset: DemoDataset, tasks: Sequence[str] | None) -> dict[st
 
 def train_loader(data_cfg: Mapping[str, Any], dataset: DemoDataset, *, batch_size: int, seed: int,
                  tasks: Sequence[str] | None, rank: int, world_size: int) -> WindowLoader:
+    """The training loader of ``data_cfg``; ``data.key_names=torchrl`` gives batches in TorchRL's VLA names."""
     weights = task_selection(dataset, tasks)
     overrides: dict[str, Any] = {"batch_size": batch_size, "seed": seed}
     if weights is not None:
@@ -59,7 +63,8 @@ def batches_from(loader: WindowLoader) -> Callable[[int], Iterator]:
 def heldout_batches(dataset: DemoDataset, batch_size: int, max_batches: int) -> list:
     """``max_batches`` batches of the test split, unaugmented, the same at every evaluation: a fixed
     shuffle, so they sample every phase of every test episode (in order, 4 batches of 8 were the
-    first 32 steps of one episode)."""
+    first 32 steps of one episode). Always in our names, whatever ``data.key_names`` says: the validation
+    metrics read them; the loss reads either."""
     n_windows = sum(dataset.episodes[i].length for i in dataset.split.test)
     bs = max(1, min(batch_size, n_windows))
     loader = make_window_loader(dataset, "test", batch_size=bs, seed=0, augment=False, mode="epoch", shuffle=True)

@@ -7,7 +7,7 @@ random init. Integer buffers (counters) are copied, not averaged.
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+from collections.abc import Iterator
 
 import torch
 from torch import nn

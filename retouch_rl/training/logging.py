@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import os
 import secrets
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 from tqdm.auto import tqdm
@@ -104,22 +105,25 @@ class RunLogger:
 
     def rewind(self, step: int) -> None:
         """On resume: drop CSV rows logged after ``step`` by the killed run, so each file holds one
-        row per step (the resumed run logs those steps again)."""
-        for backend in self.backends:
-            log_dir = getattr(getattr(backend, "experiment", None), "log_dir", None)
-            if log_dir is None or not hasattr(backend.experiment, "files"):
+        row per step (the resumed run logs those steps again).
+
+        The rows are cut in TorchRL's CSV output layout (``<log_dir>/<exp_name>/scalars/<name>.csv``,
+        one ``step,value`` line per log) with the logger closed; a fresh ``CSVLogger`` then appends
+        after them. The logger's open files are never touched."""
+        from torchrl.record.loggers import CSVLogger
+
+        for i, backend in enumerate(self.backends):
+            if not isinstance(backend, CSVLogger):
                 continue
-            for path in Path(log_dir, "scalars").rglob("*.csv"):
+            backend.close()
+            for path in Path(backend.log_dir, backend.exp_name, "scalars").rglob("*.csv"):
                 rows = [r for r in path.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
                 write_text_atomic(path, "".join(r + "\n" for r in rows))
+            self.backends[i] = CSVLogger(exp_name=backend.exp_name, log_dir=backend.log_dir)
 
     def close(self) -> None:
         for backend in self.backends:
-            exp = getattr(backend, "experiment", None)
-            if hasattr(exp, "finish"):
-                exp.finish()
-            for f in getattr(exp, "files", {}).values():
-                f.close()
+            backend.close()  # wandb: finishes the run
 
 
 def progress(total: int, initial: int = 0, desc: str = "", enabled: bool = True) -> tqdm:

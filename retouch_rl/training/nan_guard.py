@@ -7,7 +7,7 @@ step from it was finite.
 """
 from __future__ import annotations
 
-from typing import Mapping
+from collections.abc import Mapping
 
 import torch
 

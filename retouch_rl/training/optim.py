@@ -1,7 +1,8 @@
 """AdamW over named parameter groups, each with its own warmup + cosine schedule [SPEC 6]."""
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import nn

@@ -6,8 +6,8 @@ draws one panel per finger with grouped bars over the five patches.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import matplotlib
 

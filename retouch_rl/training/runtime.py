@@ -80,12 +80,13 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def check_data_dir(path: str | None) -> Path:
+def check_data_dir(path: str | None, what: str = "the dataset folder written by `retouch-rl collect`") -> Path:
+    """``data.dir``, the dataset every reading recipe takes, as an existing folder."""
     if not path:
-        raise ValueError("data.dir: no dataset given; pass data.dir=<folder written by `retouch-rl collect`>")
+        raise ValueError(f"data.dir: no dataset given; pass data.dir=<{what}>")
     p = Path(path)
     if p.exists() and not p.is_dir():
-        raise ValueError(f"data.dir: {p} is a file; expected the dataset folder written by `retouch-rl collect`")
+        raise ValueError(f"data.dir: {p} is a file; expected {what}")
     if not p.is_dir():
         raise FileNotFoundError(f"data.dir: dataset folder {p} does not exist")
     return p

@@ -7,11 +7,12 @@ A sampled window (episode, chunk start ``t``) comes from the data pipeline's ``W
 memmap is read, so stage 1 never decodes images. Batch ``k`` is a pure function of
 ``(seed, rank, k)``, so a resume needs only the batch counter.
 
-Output batch: ``Keys.TACTILE`` ``(B, 4, 5, 120, 3)``: history, history, future, future.
+Output batch: ``Keys.TACTILE`` ``(B, 4, F, N, 3)`` (the dataset layout's frame, ``(5, 120, 3)`` for the
+built-in hand): history, history, future, future.
 """
 from __future__ import annotations
 
-from typing import Iterator, Mapping
+from collections.abc import Iterator, Mapping
 
 import numpy as np
 import torch
@@ -19,7 +20,7 @@ from tensordict import TensorDict
 
 from retouch_rl.data.dataset import DemoDataset
 from retouch_rl.data.window_sampler import WindowIndex, WindowSampler
-from retouch_rl.schema import HISTORY, HORIZON, TACTILE_FRAME, Keys
+from retouch_rl.schema import HISTORY, HORIZON, Keys, tactile_frame
 
 
 class TPEFrameLoader:
@@ -55,7 +56,7 @@ class TPEFrameLoader:
 
     def get_batch(self, k: int) -> TensorDict:
         episodes, starts = self.sampler.index.locate(self.sampler.batch(k))
-        frames = np.empty((len(episodes), self.frames_per_example, *TACTILE_FRAME), dtype=np.float32)
+        frames = np.empty((len(episodes), self.frames_per_example, *tactile_frame(self.dataset.layout)), dtype=np.float32)
         for i, (e, picks) in enumerate(zip(episodes, self.frame_indices(k, np.asarray(episodes), np.asarray(starts)))):
             np.take(self.dataset.arrays(int(e))["tactile"], picks, axis=0, out=frames[i])
         x = torch.from_numpy(frames)

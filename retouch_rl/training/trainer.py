@@ -32,9 +32,10 @@ from __future__ import annotations
 
 import contextlib
 import time
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any
 
 import torch
 from torch import nn
@@ -42,8 +43,12 @@ from torch import nn
 from retouch_rl.integrity import load_state_checked
 from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import (
-    CheckpointMismatchError, capture_rng, check_resume_config, load_checkpoint,
-    restore_rng, save_checkpoint,
+    CheckpointMismatchError,
+    capture_rng,
+    check_resume_config,
+    load_checkpoint,
+    restore_rng,
+    save_checkpoint,
 )
 from retouch_rl.training.ema import EMA
 from retouch_rl.training.logging import RunLogger, progress
@@ -190,6 +195,7 @@ class Trainer:
             "extra": self.extra_state() if self.extra_state else {},
             "logger": self.logger.run_ids(),  # a resume logs into the same wandb run
             **{k: self.identity.get(k) for k in ("model_config", "layout", "split_id")},
+            "layout_spec": self.identity.get("layout_spec"),  # the hand, so the policy rebuilds without its dataset
         }
 
     def save(self, name: str = "last.pt") -> Path | None:

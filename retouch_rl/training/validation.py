@@ -11,15 +11,17 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from retouch_rl.modules.masked_mean import masked_mean
 from retouch_rl.modules.policy import ReTouchPolicy
-from retouch_rl.schema import ARM_DOF, HORIZON, NUM_FINGERS, REFINE_OFFSETS, SEGMENT, STATE_DIM, Keys
+from retouch_rl.modules.refinement import carried_prefix_length
+from retouch_rl.schema import ARM_DOF, HORIZON, REFINE_OFFSETS, STATE_DIM, Keys
 
 JOINTS = {"all": slice(0, STATE_DIM), "arm": slice(0, ARM_DOF), "hand": slice(ARM_DOF, STATE_DIM)}
 SAME_START = 1e-8  # rad^2: first chunks spread less than this start alike (no scene to read)
 
 
 def hae_targets(policy: ReTouchPolicy, td, context) -> torch.Tensor:
-    """(B, 20, D) HAE states at the future-tactile positions, at the alignment layer."""
+    """(B, S, D) HAE states at the future-tactile positions, at the alignment layer (S = 20 for five fingers)."""
     hae = policy.hae
     state = policy.normalize_state(td.get(Keys.PROPRIO))
     slots = hae.tactile.future_tokens(td.get(Keys.FUTURE_TACTILE))
@@ -28,16 +30,16 @@ def hae_targets(policy: ReTouchPolicy, td, context) -> torch.Tensor:
 
 
 def latent_cosine(policy: ReTouchPolicy, latents: torch.Tensor, target: torch.Tensor, offset: int) -> torch.Tensor:
-    """(B,) mean token cosine of ``g(Z)`` and the HAE targets over tokens whose interval starts >= o."""
-    first = offset // SEGMENT * NUM_FINGERS
+    """(B,) mean token cosine of ``g(Z)`` and the HAE targets over tokens whose interval starts >= o
+    (the tokens after the carried prefix)."""
+    first = int(carried_prefix_length(torch.tensor(offset), policy.fae.num_fingers))
     return F.cosine_similarity(policy.projector(latents), target, dim=-1)[:, first:].mean(-1)
 
 
 def suffix_mse(chunk: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, offset: int) -> dict[str, torch.Tensor]:
     """(B,) action MSE over the valid steps ``o..15`` in joint units, per joint group."""
-    m = mask[:, offset:].float()
     err = (chunk[:, offset:] - truth[:, offset:]).pow(2)
-    return {g: (err[..., j].mean(-1) * m).sum(-1) / m.sum(-1).clamp_min(1) for g, j in JOINTS.items()}
+    return {g: masked_mean(err[..., j].mean(-1), mask[:, offset:], dim=-1) for g, j in JOINTS.items()}
 
 
 def diagnose_batch(policy: ReTouchPolicy, td, generator: torch.Generator, offsets) -> dict:

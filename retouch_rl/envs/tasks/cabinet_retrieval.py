@@ -74,7 +74,14 @@ import numpy as np
 
 from retouch_rl.envs import params
 from retouch_rl.envs.expert_utils import (
-    N_ARM, OPEN, hand_down, hand_posture, hand_side, reach, rotate_toward, step_toward,
+    N_ARM,
+    OPEN,
+    hand_down,
+    hand_posture,
+    hand_side,
+    reach,
+    rotate_toward,
+    step_toward,
 )
 from retouch_rl.envs.params import Param
 from retouch_rl.envs.robot import ARM_JOINTS

@@ -79,8 +79,8 @@ from retouch_rl.envs.expert_utils import N_ARM, hand_posture, reach, rotate_towa
 from retouch_rl.envs.params import Param
 from retouch_rl.envs.robot import HAND_JOINTS, HOME
 from retouch_rl.envs.spec_utils import WORLD_CONAFFINITY, WORLD_CONTYPE, axis_angle_quat, set_contact
-from retouch_rl.envs.task import BlindSweep, Task, register_task
 from retouch_rl.envs.tactile import PAD_RADIUS
+from retouch_rl.envs.task import BlindSweep, Task, register_task
 
 # Dropper (m), body origin at the bulb's centre. The bulb's two cheeks (slabs on sprung slides)
 # are what the thumb and index squeeze; cap, collar and tube are rigid.
@@ -403,7 +403,7 @@ class LiquidTransfer(Task):
     # ---- lights (setting `lighting`) -----------------------------------------------------------
     def _reset_lights(self, sim, rng) -> None:
         """Nominal lights; in `lighting`, this episode's swings (what the cameras see: ``rng``)."""
-        m, d = sim.model, sim.data
+        m = sim.model
         diffuse, direction, head_d, head_a = self.light_nominal
         m.light_diffuse[self.lamps] = diffuse
         m.light_dir[self.lamps] = direction
