@@ -24,6 +24,7 @@ from retouch_rl.data import DatasetStats, DemoDataset, write_synthetic_dataset
 from retouch_rl.data import format as fmt
 from retouch_rl.data.lerobot_format import export_lerobot, import_lerobot
 from retouch_rl.data.png import decode_png, encode_png
+from retouch_rl.schema import STD_FLOOR
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
@@ -164,7 +165,7 @@ def test_a_constant_dimension_keeps_a_floored_std_that_loads(tmp_path):
         steps["action"][:, 3] = 0.25  # a joint the expert never moves
         w.write(steps, task="A", success=True)
     ds = finalize_dataset(tmp_path / "d")
-    assert 0 < float(DemoDataset(ds.root).stats.action_std[3]) <= 1e-6
+    assert float(DemoDataset(ds.root).stats.action_std[3]) == pytest.approx(STD_FLOOR)  # floored, not 0
 
 
 def test_an_edited_json_file_is_refused_by_name(tmp_path):
