@@ -52,7 +52,7 @@ def commands(policy, ticks=20):
 
 def test_remote_policy_sends_the_same_commands_as_the_local_one(tiny, server):
     with PolicyClient(server.url) as client:
-        assert client.metadata["latents_shape"] == [tiny.cfg.num_slots, tiny.cfg.expert_dim]
+        assert client.metadata["latents_shape"] == [tiny.num_slots, tiny.cfg.expert_dim]
         remote = commands(client)
     assert torch.equal(remote, commands(tiny))
 

@@ -15,13 +15,14 @@ from matplotlib import colormaps
 from PIL import Image, ImageDraw
 
 from retouch_rl.atomic import atomic_path
+from retouch_rl.layout import builtin_layout
 from retouch_rl.schema import VIEWS, Keys
 
-PAD_ROWS, PAD_COLS = 12, 10  # taxel j = row * 10 + col [layout]
 FORCE_SCALE_N = 2.0  # force norm shown at full color
+PAD_GRID = builtin_layout().grid  # the simulated hand's (rows, cols): taxel j = row * cols + col [layout]
 
 
-def tactile_heatmap(frame: torch.Tensor, width: int, grid: tuple[int, int] = (PAD_ROWS, PAD_COLS)) -> np.ndarray:
+def tactile_heatmap(frame: torch.Tensor, width: int, grid: tuple[int, int] = PAD_GRID) -> np.ndarray:
     """(F, rows * cols, 3) taxel forces, e.g. (5, 120, 3) -> (h, width, 3) uint8 heat-map strip, fingers
     left to right; ``grid`` is the layout's pad grid."""
     norm = frame.float().norm(dim=-1).clamp(max=FORCE_SCALE_N) / FORCE_SCALE_N  # (F, N)

@@ -13,7 +13,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from retouch_rl.schema import HORIZON, NUM_FINGERS, SEGMENT, VIEWS
+from retouch_rl.schema import HORIZON, SEGMENT, VIEWS
 
 VISION = ("patch", "keypoints")
 ACTIONS = ("absolute", "delta")  # chunk representation: joint targets, or targets minus the chunk-start state
@@ -127,11 +127,6 @@ class PolicyConfig:
         """Foresight-query / future-tactile tokens of a hand: one per finger per 4-step segment of
         the horizon (20 for five fingers), 0 for variants without them."""
         return (HORIZON // SEGMENT) * num_fingers if self.switches.foresight else 0
-
-    @property
-    def num_slots(self) -> int:
-        """``slots_for`` the built-in five-finger hand; a policy's own count is ``ReTouchPolicy.num_slots``."""
-        return self.slots_for(NUM_FINGERS)
 
     @property
     def task_names(self) -> tuple[str, ...]:
