@@ -66,6 +66,11 @@ class Keys:
     # Per-step action and episode bookkeeping.
     ACTION = "action"  # (18,) float32, absolute joint-position command, rad
     EXPERT_ACTION = "expert_action"  # (18,) float32, the scripted expert's command at this state
+    # The DAgger label of a chunk start (``make_env(expert_chunks=True)``; envs/counterfactual.py).
+    LABELLED = ("expert_chunk", "labelled")  # () bool, this step carries a label (every 16th step)
+    LABEL_CHUNK = ("expert_chunk", "action")  # (16, 18) float32, the expert's chunk from this state
+    LABEL_TACTILE = ("expert_chunk", "tactile")  # (16, 5, 120, 3) float32, the touch that follows it
+    LABEL_MASK = ("expert_chunk", "mask")  # (16,) bool, False past the counterfactual's end
     SCORE = "score"  # () float32 in [0, 1], rubric credit earned so far
     SUCCESS = "success"  # () bool
     EPISODE = "episode"  # () int64, episode index within a dataset

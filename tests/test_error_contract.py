@@ -107,6 +107,11 @@ def _train(*args: str) -> list[str]:
     return ["train", *TRAIN, "data.dir={world}/demos", "steps=4", *args]
 
 
+def _dagger(*args: str) -> list[str]:
+    return ["dagger", "checkpoint={world}/run", "data.dir={world}/demos", "tasks=[BottleGrasp]", "settings=[pull]",
+            "out_dir={world}/fresh", *args]
+
+
 # (case id, argv with {world} for the fixture folder, text the one line must contain)
 CASES = [
     ("collect-one-episode", ["collect", "task=ButtonPress", "episodes=1", "out_dir={world}/new_demos"], "episodes: expected >= 2"),
@@ -181,6 +186,14 @@ CASES = [
                                         "schedule_options={{guidance_beta: -1}}"], "schedule_options.guidance_beta"),
     ("evaluate-schedule-option-unknown", ["evaluate", "checkpoint={world}/no_export", "schedule=async_blend",
                                           "tasks=ButtonPress", "schedule_options={{nope: 1}}"], "unknown ['nope']"),
+    ("dagger-no-checkpoint", ["dagger", "data.dir={world}/demos", "out_dir={world}/fresh"], "checkpoint"),
+    ("dagger-export-not-training", _dagger("checkpoint={world}/run/policy.safetensors"), "training checkpoint"),
+    ("dagger-truncated-checkpoint", _dagger("checkpoint={world}/truncated.pt"), "truncated.pt"),
+    ("dagger-beta-schedule", _dagger("beta.schedule=cosine"), "beta.schedule"),
+    ("dagger-beta-range", _dagger("beta.start=1.5"), "beta.start"),
+    ("dagger-bad-push", _dagger("curriculum=[{{setting_params: null, disturbance: {{push_prob: 2}}}}]"), "push_prob"),
+    ("dagger-setting-of-no-task", _dagger("tasks=[PipettePress]"), "settings"),
+    ("dagger-no-data", _dagger("data.dir=null"), "data.dir"),
     ("train-unknown-variant", _train("out_dir={world}/fresh", "variant=nope"), "fixed_latents, full, no_future_tactile"),
 ]
 

@@ -166,6 +166,21 @@ def test_a_ten_times_faster_pull_ends_cleanly_with_finite_observations():
     assert s.termination == "failure" and s.reason == "the bottle fell over" and s.status.credit == 0.5
 
 
+def test_the_pull_profile_is_drawn_per_episode_from_its_ranges():
+    ranges = {"pull_after_s": (0.5, 1.5), "pull_rate": (0.02, 0.06), "pull_stiffness": (200.0, 400.0)}
+    s = TactileHandSim("BottleGrasp", setting="pull", setting_params=ranges)
+    drawn = []
+    for seed in (0, 1):
+        s.reset(seed)
+        drawn.append((s.task.pull_after, s.task.pull_rate, s.task.pull_k))
+        assert all(lo <= v <= hi for v, (lo, hi) in zip(drawn[-1], ranges.values()))
+    assert drawn[0] != drawn[1]
+    s.reset(0)
+    while s.task.pull_state == "off" and s.termination is None:
+        s.step(s.expert_action())
+    assert s.task.pull_state == "on"  # the drawn start time, not the range, is what the pull waits for
+
+
 def test_setting_params_are_validated():
     with pytest.raises(ValueError, match="pull_rate"):
         TactileHandSim("BottleGrasp", setting="pull", setting_params={"pull_rate": -1.0})

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
+from retouch_rl.envs.disturbance import DisturbanceConfig
 from retouch_rl.envs.sensor import SensorConfig
 
 
@@ -28,6 +29,7 @@ class SimConfig:
         slip_speed: local sliding speed (m/s, the tactile sensor's slip channels) above which a
             taxel counts as slipping from the start of the stick/slip solve.
         sensor: the tactile sensor model (noise, offset, drift, saturation, latency, dead taxels).
+        disturbance: random pushes and a friction drop on the task's object (off by default).
         max_contact_force: protective stop above this contact force on the robot, N.
         joint_limit_margin: protective stop when a joint passes its range by this much, rad.
         max_joint_speed: instability stop above this joint speed, rad/s.
@@ -45,6 +47,7 @@ class SimConfig:
     tactile_sigma: float = 0.003
     slip_speed: float = 0.005
     sensor: SensorConfig = field(default_factory=SensorConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
     max_contact_force: float = 400.0
     joint_limit_margin: float = 0.2
     max_joint_speed: float = 60.0
@@ -66,6 +69,9 @@ class SimConfig:
         if not isinstance(self.sensor, SensorConfig):
             raise ValueError(f"SimConfig.sensor: expected a SensorConfig, got {type(self.sensor).__name__}")
         self.sensor.validate()
+        if not isinstance(self.disturbance, DisturbanceConfig):
+            raise ValueError(f"SimConfig.disturbance: expected a DisturbanceConfig, got {type(self.disturbance).__name__}")
+        self.disturbance.validate()
         return self
 
     def with_(self, **kw) -> SimConfig:

@@ -72,6 +72,8 @@ class ParamValues(Mapping):
         return self._values[key]
 
     def __getattr__(self, key: str) -> Value:
+        if key.startswith("_"):  # copy/pickle probe dunders before _values exists
+            raise AttributeError(key)
         try:
             return self._values[key]
         except KeyError:

@@ -22,6 +22,7 @@ import mujoco
 import numpy as np
 
 from retouch_rl.envs.config import SimConfig
+from retouch_rl.envs.disturbance import Disturbances, disturbed_body
 from retouch_rl.envs.ik import ArmIK
 from retouch_rl.envs.robot import HOME, JOINT_RANGES, JOINTS, RobotNames
 from retouch_rl.envs.scene import build_model
@@ -82,6 +83,7 @@ class TactileHandSim:
         self._robot_geom = np.isin(m.geom_bodyid, list(robot_bodies))
         self.max_steps = int(round(self.task.timeout_s / self.cfg.control_dt))
         self.task.bind(self)
+        self.disturbances = Disturbances(self.cfg.disturbance, m, disturbed_body(self)) if self.cfg.disturbance.active else None
         self.tactile = np.zeros(TACTILE_FRAME, np.float32)
         self.true_tactile = np.zeros(TACTILE_FRAME, np.float32)
         self._history: deque[np.ndarray] = deque(maxlen=HISTORY)
@@ -146,7 +148,7 @@ class TactileHandSim:
             raise ValueError(f"reset: unknown options {unknown}; valid: ['hidden_seed', 'setting_params']")
         self.task.configure({**self.setting_params, **(options.get("setting_params") or {})})
         seq = np.random.SeedSequence(seed)
-        visible, hidden, noise = seq.spawn(3)
+        visible, hidden, noise, disturb = seq.spawn(4)
         if options.get("hidden_seed") is not None:
             hidden = np.random.SeedSequence([int(options["hidden_seed"]), 1])
         rng = np.random.default_rng(visible if seed is not None else None)
@@ -156,6 +158,8 @@ class TactileHandSim:
         d.qpos[self.qpos_adr] = HOME
         d.ctrl[:STATE_DIM] = HOME
         self.task.reset(self, rng)
+        if self.disturbances is not None:
+            self.disturbances.reset(self, np.random.default_rng(disturb if seed is not None else None))
         mujoco.mj_forward(m, d)
         self.steps = 0
         self.termination = None
@@ -193,6 +197,8 @@ class TactileHandSim:
         m, d = self.model, self.data
         mujoco.mj_getState(m, d, self._state, self._state_spec)  # the last finite state
         self.task.before_step(self)
+        if self.disturbances is not None:
+            self.disturbances.apply(self)
         warn0 = [d.warning[w].number for w in _BAD_WARNINGS]
         m.opt.disableflags |= _SENSOR_OFF
         for k in range(self.cfg.substeps):
@@ -261,6 +267,14 @@ class TactileHandSim:
         adr = d.contact.efc_address[:n]
         ok = on_robot & (adr >= 0)
         return float(d.efc_force[adr[ok]].max()) if ok.any() else 0.0
+
+    def calm(self) -> None:
+        """Remove every disturbance from now on: the task's own (``Task.calm``), the pushes and friction
+        drop, and a sensor fault. What the DAgger labeller's counterfactual copy runs under."""
+        self.task.calm(self)
+        if self.disturbances is not None:
+            self.disturbances.calm(self)
+        self.sensor.fault = None
 
     # ---- helpers for tasks and experts ---------------------------------------------------------
     def expert_action(self, blind: float | None = None) -> np.ndarray:

@@ -113,6 +113,8 @@ class Task(ABC):
     params: ClassVar[dict[str, dict[str, Param]]] = {}
     # The force-blind expert's swept parameter (the touch audit); None: the task has none yet.
     blind: ClassVar[BlindSweep | None] = None
+    # The body the pushes and friction drops of ``envs/disturbance.py`` act on; None: the hand.
+    disturbed_body: ClassVar[str | None] = None
 
     def __init__(self, setting: str = "standard", setting_params: Mapping | None = None):
         valid = self.all_settings()
@@ -176,6 +178,10 @@ class Task(ABC):
 
     def before_step(self, sim: TactileHandSim) -> None:  # noqa: B027  an optional hook
         """Called before each control step's physics (disturbances, dynamic lights). Default: nothing."""
+
+    def calm(self, sim: TactileHandSim) -> None:  # noqa: B027  an optional hook
+        """Switch this task's own disturbance off for the rest of the episode (a pull, a push): the
+        DAgger labeller asks the expert what it would do from a state without it. Default: nothing."""
 
     @abstractmethod
     def evaluate(self, sim: TactileHandSim) -> TaskStatus:

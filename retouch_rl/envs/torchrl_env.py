@@ -4,6 +4,8 @@ Keys (per env; a leading ``[num_envs]`` dim when ``num_envs > 1``):
 ``tactile`` (5, 120, 3), ``tactile_window`` (10, 5, 120, 3), ``proprio`` (18,),
 ``("images", view)`` (H, W, 3) uint8 for each view when ``render=True``, ``instruction`` (str),
 ``task_id`` (), ``score`` (), ``success`` (), ``expert_action`` (18,) with ``expert_labels=True``;
+with ``expert_chunks=True`` the DAgger label of every 16th step (``Keys.LABEL_*``: the expert's
+chunk from that state and the touch that follows it, ``envs/counterfactual.py``; zeros elsewhere);
 ``action`` (18,); ``reward`` (1,) = credit gained; ``done``/``terminated``/``truncated`` (1,).
 
 The simulations are stepped in one process, one after the other: MuJoCo's step is far cheaper
@@ -21,8 +23,9 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from retouch_rl.envs.config import SimConfig
+from retouch_rl.envs.counterfactual import expert_chunk
 from retouch_rl.envs.gym_env import TactileHandEnv
-from retouch_rl.schema import HISTORY, STATE_DIM, TACTILE_FRAME, VIEWS, Keys
+from retouch_rl.schema import HISTORY, HORIZON, STATE_DIM, TACTILE_FRAME, VIEWS, Keys
 
 
 class TactileHandTorchEnv(EnvBase):
@@ -42,6 +45,7 @@ class TactileHandTorchEnv(EnvBase):
         # Collector with default options (policy device None) need not cast every step's TensorDict
         setting_params: dict | None = None,
         task_names: Sequence[str] | None = None,
+        expert_chunks: bool = False,
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs: expected >= 1, got {num_envs}")
@@ -55,6 +59,7 @@ class TactileHandTorchEnv(EnvBase):
         self.render_images = bool(render)
         self.image_size = int(image_size)
         self.expert_labels = bool(expert_labels)
+        self.expert_chunks = bool(expert_chunks)
         self.control_dt = self.envs[0].control_dt
         self.instruction = self.envs[0].instruction
         self._episodes = np.zeros(self.num_envs, dtype=np.int64)
@@ -78,6 +83,13 @@ class TactileHandTorchEnv(EnvBase):
         }
         if self.expert_labels:
             obs[Keys.EXPERT_ACTION] = Bounded(low.clone(), high.clone(), shape=(*b, STATE_DIM), dtype=torch.float32)
+        if self.expert_chunks:
+            obs[Keys.LABELLED[0]] = Composite({
+                Keys.LABELLED[1]: Categorical(2, shape=b, dtype=torch.bool),
+                Keys.LABEL_CHUNK[1]: Unbounded((*b, HORIZON, STATE_DIM), dtype=torch.float32),
+                Keys.LABEL_TACTILE[1]: Unbounded((*b, HORIZON, *TACTILE_FRAME), dtype=torch.float32),
+                Keys.LABEL_MASK[1]: Categorical(2, shape=(*b, HORIZON), dtype=torch.bool),
+            }, shape=b)
         if self.render_images:
             s = self.image_size
             obs[Keys.IMAGES] = Composite(
@@ -149,12 +161,29 @@ class TactileHandTorchEnv(EnvBase):
             data["reward"] = reward.reshape(*self.batch_size, 1)
         if self.expert_labels:
             data[Keys.EXPERT_ACTION] = gather([e.expert_action() for e in self.envs])
+        if self.expert_chunks:
+            data[Keys.LABELLED[0]] = {k: gather(v) for k, v in self._labels(sims).items()}
         if self.render_images:
             views = [e.images() for e in self.envs]
             data[Keys.IMAGES] = {v: gather([im[v] for im in views]) for v in VIEWS}
         td = TensorDict(data, batch_size=self.batch_size, device=self.device)
         td.set(Keys.INSTRUCTION, self._instruction_leaf())
         return td
+
+    @staticmethod
+    def _labels(sims) -> dict[str, list[np.ndarray]]:
+        """The counterfactual expert chunk of each sim at a chunk start (every HORIZON steps), zeros elsewhere."""
+        out: dict[str, list[np.ndarray]] = {"labelled": [], "action": [], "tactile": [], "mask": []}
+        for sim in sims:
+            due = sim.steps % HORIZON == 0 and sim.termination is None
+            label = expert_chunk(sim) if due else {
+                "action": np.zeros((HORIZON, STATE_DIM), np.float32),
+                "tactile": np.zeros((HORIZON, *TACTILE_FRAME), np.float32),
+                "mask": np.zeros(HORIZON, bool)}
+            out["labelled"].append(np.asarray(due))
+            for k, v in label.items():
+                out[k].append(v)
+        return out
 
     def _instruction_leaf(self):
         if getattr(self, "_instruction", None) is None:
@@ -193,6 +222,7 @@ def make_env(
     expert_labels: bool = False,
     setting_params: dict | None = None,
     task_names: Sequence[str] | None = None,
+    expert_chunks: bool = False,
     **kw,
 ) -> TactileHandTorchEnv:
     """A TorchRL env of ``task`` (a registered task: ``registered_tasks()``) in ``setting`` (one of
@@ -200,7 +230,8 @@ def make_env(
 
     ``setting_params`` overrides the setting's parameters (``Task.params``; ``retouch-rl show-env``
     lists them). ``task_names`` is the task list ``task_id`` indexes (a policy's
-    ``cfg.task_names``; default ``default_task_names(task)``). Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or
+    ``cfg.task_names``; default ``default_task_names(task)``). ``expert_chunks`` adds the DAgger
+labels (module docstring). Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or
     ``cfg=SimConfig(...)``.
     """
     cfg = kw.pop("cfg", None) or SimConfig()
@@ -210,4 +241,4 @@ def make_env(
         raise ValueError(f"make_env: unknown options {unknown}; valid SimConfig fields: {sorted(fields)}")
     cfg = cfg.with_(**kw) if kw else cfg
     return TactileHandTorchEnv(task, setting, num_envs, render, image_size, seed, expert_labels, cfg,
-                               setting_params=setting_params, task_names=task_names)
+                               setting_params=setting_params, task_names=task_names, expert_chunks=expert_chunks)

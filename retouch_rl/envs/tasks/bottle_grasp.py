@@ -165,6 +165,8 @@ class BottleGrasp(Task):
     timeout_s = 60.0
     params = {
         "standard": {
+            "x": Param(X_RANGE, "bottle centre, distance from the robot base, m (barely seen)", minimum=0.3),
+            "y": Param(Y_RANGE, "bottle centre, sideways, m (barely seen)"),
             "mass": Param((0.1, 0.5), "the bottle's mass, kg (hidden; log-uniform)", test=(0.08, 0.6),
                           minimum=0.01),
             "friction": Param((0.45, 0.8), "the bottle's friction coefficient (hidden)", test=(0.4, 0.9),
@@ -188,6 +190,7 @@ class BottleGrasp(Task):
                               minimum=0.1),
         },
     }
+    disturbed_body = "bottle"
     blind = BlindSweep("squeeze", "rad", (0.03, 0.05, 0.08, 0.12, 0.17, 0.24, 0.33, 0.45, 0.6, 0.8),
                        "squeeze past the touching posture (index mcp; about 20 N of grip per rad)")
 
@@ -237,7 +240,7 @@ class BottleGrasp(Task):
     def reset(self, sim, rng):
         super().reset(sim, rng)
         m, d, p = sim.model, sim.data, self.p
-        x, y = rng.uniform(*X_RANGE), rng.uniform(*Y_RANGE)
+        x, y = params.draw(rng, p.x), params.draw(rng, p.y)
         d.qpos[self.qadr: self.qadr + 7] = [x, y, HALF_HEIGHT, 1, 0, 0, 0]
         m.geom_rgba[self.table, :3] = np.clip(np.asarray(TABLE_RGB) + rng.uniform(-1, 1, 3) * p.table_jitter, 0, 1)
         m.geom_rgba[self.geom, 3] = m.mat_rgba[m.geom_matid[self.geom], 3] = p.bottle_alpha
@@ -261,6 +264,7 @@ class BottleGrasp(Task):
         self.pull_peak, self.dislodged = 0.0, False
         if self.pull_state == "off":
             self.pull_k, self.pull_rate = params.draw(rng, p.pull_stiffness), params.draw(rng, p.pull_rate)
+            self.pull_after = params.draw(rng, p.pull_after_s)  # a range, as the Param declares, is drawn too
         m.tendon_stiffness[self.spring] = 0.0
         m.tendon_damping[self.spring] = 0.0
         d.mocap_pos[self.mocap] = [x, y, -0.2]
@@ -305,7 +309,7 @@ class BottleGrasp(Task):
         if self.pull_state == "none":
             return
         m, d, p = sim.model, sim.data, self.p
-        if self.pull_state == "off" and self.lifted_since is not None and sim.time - self.lifted_since >= p.pull_after_s:
+        if self.pull_state == "off" and self.lifted_since is not None and sim.time - self.lifted_since >= self.pull_after:
             # Hook the spring on, slack: the anchor starts right below the bottle's hook.
             self.pull_state, self.pull_ref = "on", self.in_hand(sim)
             d.mocap_pos[self.mocap] = d.site_xpos[self.hook] - [0.0, 0.0, SLACK]
@@ -322,6 +326,11 @@ class BottleGrasp(Task):
                 m.tendon_stiffness[self.spring] = m.tendon_damping[self.spring] = 0.0
             else:
                 d.mocap_pos[self.mocap, 2] -= self.pull_rate * sim.cfg.control_dt
+
+    def calm(self, sim):
+        """No pull from now on: the spring is unhooked and never hooks on again."""
+        self.pull_state = "none"
+        sim.model.tendon_stiffness[self.spring] = sim.model.tendon_damping[self.spring] = 0.0
 
     # ---- rubric --------------------------------------------------------------------------------
     def evaluate(self, sim):

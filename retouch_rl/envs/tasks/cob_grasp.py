@@ -152,6 +152,7 @@ class CobGrasp(Task):
             "margin": Param(0.01, "the ring keeps this far outside the training region (m)", minimum=0.0),
         },
     }
+    disturbed_body = "cob"
     blind = BlindSweep("pinch_force", "N", (0.15, 0.25, 0.4, 0.6, 0.9, 1.3, 1.8, 2.5, 3.5, 5.0),
                        "the pinch force, fixed from the first touch (the full expert commands 0.1-5 N)")
 
