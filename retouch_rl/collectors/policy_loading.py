@@ -34,7 +34,7 @@ def _is_export(path: Path) -> bool:
     return path.is_dir() and (path / "config.json").is_file() and (path / "model.safetensors").is_file()
 
 
-def _find_in_run(run: Path, training: bool) -> Path | None:
+def find_in_run(run: Path, training: bool) -> Path | None:
     """The newest training checkpoint in a run folder, or (deploy only) its export."""
     files = sorted((p for p in run.rglob("*") if p.suffix in CHECKPOINT_SUFFIXES and p.is_file()
                     and not any(part.startswith(".") for part in p.relative_to(run).parts)),
@@ -71,7 +71,7 @@ def load_policy(path: str | Path, *, training: bool = False) -> ReTouchPolicy:
     if not path.exists():
         raise ValueError(f"checkpoint: {str(path)!r} does not exist")
     if path.is_dir() and not _is_export(path):
-        found = _find_in_run(path, training)
+        found = find_in_run(path, training)
         if found is None:
             want = "a training checkpoint (*.pt)" if training else "policy.safetensors/ or a training checkpoint"
             raise ValueError(f"checkpoint: folder {str(path)!r} holds no {want}")

@@ -332,11 +332,11 @@ def update_best(out: Path, scores: dict[int, dict], checkpoints: dict[int, Path]
 # ---- the run ------------------------------------------------------------------------------------------
 def start_checkpoint(path: str) -> Path:
     """The training checkpoint file of ``checkpoint=`` (a run folder is searched for it)."""
-    from retouch_rl.collectors.policy_loading import _find_in_run
+    from retouch_rl.collectors.policy_loading import find_in_run
 
     p = Path(path)
     if p.is_dir():
-        found = _find_in_run(p, training=True)
+        found = find_in_run(p, training=True)
         if found is None:
             raise ValueError(f"checkpoint: folder {str(p)!r} holds no training checkpoint (*.pt); DAgger finetunes "
                              "the HAE too, so it needs the train run, not the deployable export")
