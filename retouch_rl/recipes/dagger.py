@@ -269,6 +269,11 @@ def image_size_of(checkpoint: Path) -> int:
 
 
 # ---- results ------------------------------------------------------------------------------------------
+def pooled(by_task: dict[str, list[float]]) -> list[float]:
+    """One setting's rollout scores over all its tasks (``evaluate_round``'s ``{task: [scores]}``)."""
+    return [v for scores in by_task.values() for v in scores]
+
+
 def summarize(out: Path, scores: dict[int, dict]) -> str:
     """The per-round table (mean score in % with its 95 % bootstrap interval) and the plot."""
     settings = list(scores[0])
@@ -277,7 +282,7 @@ def summarize(out: Path, scores: dict[int, dict]) -> str:
     for r, row in sorted(scores.items()):
         cells, means = [], []
         for s in settings:
-            values = [v for t in row[s].values() for v in t]
+            values = pooled(row[s])
             m, lo, hi = bootstrap_ci(values)
             cells.append(f"{100 * m:.1f} [{100 * lo:.1f}, {100 * hi:.1f}]")
             means.append(m)
@@ -297,7 +302,7 @@ def plot_rounds(scores: dict[int, dict], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(6, 4))
     rounds = sorted(scores)
     for s in scores[0]:
-        stats = [bootstrap_ci([v for t in scores[r][s].values() for v in t]) for r in rounds]
+        stats = [bootstrap_ci(pooled(scores[r][s])) for r in rounds]
         mean = [100 * m for m, _, _ in stats]
         ax.errorbar(rounds, mean, yerr=[[100 * (m - lo) for m, lo, _ in stats], [100 * (hi - m) for m, _, hi in stats]],
                     marker="o", capsize=3, label=s)
@@ -314,7 +319,7 @@ def plot_rounds(scores: dict[int, dict], path: Path) -> Path:
 
 def update_best(out: Path, scores: dict[int, dict], checkpoints: dict[int, Path]) -> dict:
     """The round with the highest mean over the evaluated settings (ties: the earlier)."""
-    means = {r: float(np.mean([np.mean([v for t in row[s].values() for v in t]) for s in row])) for r, row in scores.items()}
+    means = {r: float(np.mean([np.mean(pooled(row[s])) for s in row])) for r, row in scores.items()}
     best = max(sorted(means), key=lambda r: means[r])
     info = {"round": best, "mean": means[best], "checkpoint": str(checkpoints[best]), "means": means}
     export = checkpoints[best].parent.parent / "policy.safetensors"
@@ -399,5 +404,5 @@ def run_rounds(cfg: DictConfig, out: Path, pool: RoundCollectors, plan: dict, ev
         state["rounds"].setdefault(str(r), {}).setdefault("eval_seconds", time.monotonic() - t0)
         fmt.write_json_atomic(state_path, state, seal=True)
         best = update_best(out, scores, checkpoints)
-        print(f"round {r}: " + ", ".join(f"{s} {100 * np.mean([v for t in row.values() for v in t]):.1f}"
+        print(f"round {r}: " + ", ".join(f"{s} {100 * np.mean(pooled(row)):.1f}"
                                           for s, row in scores[r].items()) + f" (best: round {best['round']})", flush=True)
