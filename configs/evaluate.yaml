@@ -15,6 +15,8 @@ workers: auto         # envs of the collector (auto: 1 for single, 2 for the oth
 schedule: blocking    # blocking | nonblocking | no_intra_chunk | fixed_latents | the execution baselines temporal_ensemble | rtc | async_blend (full passes only; docs/execution.md)
 schedule_options: null  # an execution baseline's options, e.g. {execution_horizon: 6, guidance_beta: 2} (StreamOptions in collectors/schedules.py; null: its defaults)
 offsets: [4, 8, 12]   # refinement offsets within the 16-step chunk
+precision: auto       # auto (bf16 on a CUDA device with bf16, else fp32) | bf16 | fp32: the policy's inference (docs/runtime.md)
+compile: none         # none | default (torch.compile of the action expert) | reduce-overhead (also CUDA graphs on CUDA)
 latency:              # sim-time inference latency
   preset: paper       # paper (52.25 / 19.54 ms) | zero | null to use the fields below
   mode: fixed         # fixed | measured (the model's own wall time; not reproducible)
@@ -26,3 +28,5 @@ image_size: 96        # rendered view size
 videos: 2             # mp4s per task and setting (the first rollouts); 0: none
 max_steps: null       # null: the task's timeout (60 s, 120 s for CabinetRetrieval/LiquidTransfer)
 out_dir: null         # null: Hydra's run folder
+probes: []            # reliance probes, each scored on the same seeds: [zero_taxels,shuffle_fingers,mask_finger,blank_images]; writes probes/<probe>/ and reliance.md/json (docs/execution.md)
+probe_finger: null    # mask_finger's finger, by the layout's name (thumb, index, middle, ring, little); null: the layout's first (the thumb)

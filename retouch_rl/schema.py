@@ -71,6 +71,13 @@ class Keys:
     LABEL_CHUNK = ("expert_chunk", "action")  # (16, 18) float32, the expert's chunk from this state
     LABEL_TACTILE = ("expert_chunk", "tactile")  # (16, 5, 120, 3) float32, the touch that follows it
     LABEL_MASK = ("expert_chunk", "mask")  # (16,) bool, False past the counterfactual's end
+    # Privileged contact state for the contact metrics (``make_env(contact_state=True)``), never a
+    # policy input: the true contact mechanics, not the sensor model's report.
+    CONTACT = "contact"
+    PAD_FORCE = ("contact", "pad_force")  # (5, 3) float32, N, true resultant force on each pad, pad frame
+    OBJECT_VELOCITY = ("contact", "object_velocity")  # (5, 3) float32, m/s, the task object's velocity
+    # at each pad's centre relative to the pad, pad frame (only for tasks that name their object)
+    PULLING = ("contact", "pulling")  # () bool, the task's own pull acts on its object (BottleGrasp pull)
     SCORE = "score"  # () float32 in [0, 1], rubric credit earned so far
     SUCCESS = "success"  # () bool
     EPISODE = "episode"  # () int64, episode index within a dataset

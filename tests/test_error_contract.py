@@ -195,6 +195,21 @@ CASES = [
     ("dagger-setting-of-no-task", _dagger("tasks=[PipettePress]"), "settings"),
     ("dagger-no-data", _dagger("data.dir=null"), "data.dir"),
     ("train-unknown-variant", _train("out_dir={world}/fresh", "variant=nope"), "fixed_latents, full, no_future_tactile"),
+    ("evaluate-unknown-probe", ["evaluate", "policy=expert", "tasks=ButtonPress", "probes=[zero_taxels,blind]"],
+     "probes: unknown probe(s) ['blind']"),
+    ("evaluate-probes-of-the-experts", ["evaluate", "policy=expert", "tasks=ButtonPress", "probes=[zero_taxels]"],
+     "probes: need policy=retouch"),
+    ("evaluate-unknown-probe-finger", ["evaluate", "checkpoint={world}/run/policy.safetensors", "tasks=BottleGrasp",
+                                       "probes=[mask_finger]", "probe_finger=pinky", "out_dir={world}/fresh"],
+     "valid: thumb, index, middle, ring, little"),
+    ("evaluate-compile-mode", ["evaluate", "checkpoint={world}/no_export", "compile=max-autotune"], "compile: expected one of"),
+    ("evaluate-precision", ["evaluate", "checkpoint={world}/no_export", "precision=fp16"], "precision: expected one of"),
+    ("serve-compile-mode", ["serve", "checkpoint={world}/no_export", "compile=yes"], "compile: expected one of"),
+    ("serve-precision", ["serve", "checkpoint={world}/no_export", "precision=fp16"], "precision: expected one of"),
+    ("benchmark-max-steps", ["benchmark", "suite=smoke", "suite.max_steps={{Nope: 3}}", "work_dir={world}/fresh"],
+     "suite.max_steps: expected null"),
+    ("benchmark-probe-settings", ["benchmark", "suite=smoke", "suite.probe_settings=[pull]", "work_dir={world}/fresh"],
+     "suite.probe_settings"),
 ]
 
 

@@ -15,6 +15,12 @@ The rollouts of a task and setting run in one of two ways (``EvalPlan.collector`
   worker. Worker ``w`` contributes its first ``rollouts // workers`` episodes (one more for the
   first ``rollouts % workers`` workers), numbered worker-major, so the scores are a function of
   ``(seed, workers)`` and not of which worker's batch arrives first.
+
+Every rollout also yields its contact metrics (``contact_metrics.rollout_metrics``: grip force,
+slip events, reaction latency, jerk at chunk seams), from the privileged contact state the envs
+emit (``make_env(contact_state=True)``); the collector path keeps only those few keys of each
+episode (``METRIC_KEYS``), never its images. ``evaluate`` saves them as ``metrics.md``/``.json``
+beside ``scores.md``/``.json`` and returns them as ``ScoreTable.metrics``.
 """
 from __future__ import annotations
 
@@ -31,6 +37,7 @@ from torchrl.envs import EnvBase
 
 from retouch_rl.atomic import write_text_atomic
 from retouch_rl.collectors.builders import FINITE_KINDS, CollectorConfig, EnvConfig, make_collector, segments
+from retouch_rl.collectors.contact_metrics import METRIC_KEYS, MetricTable, metric_line, rollout_metrics
 from retouch_rl.schema import Keys
 
 # Rollout timeouts in seconds [SPEC 7]; the env truncates by itself, this bounds the loop.
@@ -88,10 +95,12 @@ def run_rollouts(
     before_rollout: Callable[[int], None] | None = None,
     desc: str | None = None,
     bar_position: int = 0,
+    on_rollout: Callable[[int, TensorDictBase], None] | None = None,
 ) -> tuple[list[float], list[TensorDictBase]]:
     """Run ``rollouts`` seeded episodes (seed + i); return their scores and the first ``keep`` rollouts.
 
     ``desc`` shows a progress bar with that label, on line ``bar_position`` (for concurrent bars).
+    ``on_rollout(i, rollout)`` sees every rollout as it ends (the contact metrics).
     """
     from tqdm import tqdm
 
@@ -102,6 +111,8 @@ def run_rollouts(
             before_rollout(seed + i)
         td = env.rollout(max_steps, policy, break_when_any_done=True)
         scores.append(rollout_score(td))
+        if on_rollout is not None:
+            on_rollout(i, td)
         if i < keep:
             kept.append(td)
     return scores, kept
@@ -123,12 +134,14 @@ def collector_rollouts(
     max_steps: int,
     keep: int = 0,
     batch_steps: int = 200,
+    on_rollout: Callable[[int, TensorDictBase], None] | None = None,
 ) -> tuple[list[float], list[TensorDictBase]]:
     """``rollouts`` episodes of at most ``max_steps`` on ``workers`` envs through the collector ``kind``.
 
     Returns the scores in rollout order (worker-major: worker 0's episodes first) and the first
     ``keep`` rollouts. Episodes past a worker's quota, and the unfinished ones at the end, are
-    dropped. ``batch_steps`` is the steps each worker runs per batch.
+    dropped. ``batch_steps`` is the steps each worker runs per batch. ``on_rollout(i, episode)``
+    sees every counted episode as it ends, holding only ``METRIC_KEYS`` (memory stays flat).
     """
     quotas = worker_quotas(rollouts, workers)
     first = [sum(quotas[:w]) for w in range(workers)]
@@ -139,7 +152,7 @@ def collector_rollouts(
     cfg = CollectorConfig(kind=kind, num_workers=workers, frames_per_batch=frames, total_frames=total, seed=seed,
                           max_frames_per_traj=max_steps)
     scores: list[float | None] = [None] * rollouts
-    finished, parts, kept = [0] * workers, {}, {}
+    finished, parts, kept, small = [0] * workers, {}, {}, {}
     collector = make_collector(cfg, env_cfg, policy)
     try:
         for batch in collector:
@@ -149,11 +162,15 @@ def collector_rollouts(
                 i = first[w] + finished[w]
                 if i < keep:
                     parts.setdefault((w, traj), []).append(seg.clone())
+                if on_rollout is not None:
+                    small.setdefault((w, traj), []).append(seg.select(*METRIC_KEYS, strict=False).clone())
                 if bool(seg["next", "done"][-1].all()):
                     scores[i] = rollout_score(seg)
                     finished[w] += 1
                     if i < keep:
                         kept[i] = torch.cat(parts.pop((w, traj)))
+                    if on_rollout is not None:
+                        on_rollout(i, torch.cat(small.pop((w, traj))))
             if finished == quotas:
                 break
     finally:
@@ -179,6 +196,7 @@ class ScoreTable:
 
     label: str
     scores: dict[str, dict[str, list[float]]] = field(default_factory=dict)
+    metrics: MetricTable | None = None  # the contact metrics of the same rollouts (``evaluate`` fills it)
 
     def add(self, setting: str, task: str, values: list[float]) -> None:
         self.scores.setdefault(setting, {})[task] = list(values)
@@ -252,6 +270,9 @@ def evaluate(
 ) -> ScoreTable:
     """Roll ``make_policy()`` out on every (setting, task) of ``plan``; save the table and videos.
 
+    Returns the ``ScoreTable`` with its ``metrics`` (a ``MetricTable`` of every rollout's contact
+    metrics), saved as ``scores.md/json`` and ``metrics.md/json`` in ``plan.out_dir``.
+
     A policy with ``make_tensordict_primer()`` (the multi-rate policy) gets its primer appended to
     each env and its noise stream restarted from the rollout's seed, so runs repeat exactly.
     ``expert=True`` builds the envs with ``expert_labels`` for ``retouch_rl.envs.expert_policy()``.
@@ -264,7 +285,7 @@ def evaluate(
 
     if plan.rollouts < 1:
         raise ValueError(f"rollouts: expected >= 1, got {plan.rollouts}")
-    table, out_dir = ScoreTable(label), Path(plan.out_dir)
+    table, out_dir = ScoreTable(label, metrics=MetricTable(label)), Path(plan.out_dir)
     render = needs_images or plan.videos > 0
     keep = plan.videos if render else 0
     for setting, tasks in plan.plan.items():
@@ -272,19 +293,22 @@ def evaluate(
             policy = make_policy()
             names = plan.task_names or _task_names_of(policy)
             params = task_setting_params(plan.setting_params, task)
+            rows: list[dict | None] = [None] * plan.rollouts
             if plan.collector != "single":
                 # The env factories of the collector add the policy's primer in every worker.
                 dt = _control_dt(plan.env_kwargs)
                 steps = plan.max_steps or max_rollout_steps(task, dt)
                 env_cfg = EnvConfig(task=task, setting=setting, render=render, image_size=plan.image_size,
                                     expert_labels=expert,
-                                    kwargs={"setting_params": params, "task_names": names, **plan.env_kwargs})
+                                    kwargs={"setting_params": params, "task_names": names, "contact_state": True,
+                                            **plan.env_kwargs})
                 scores, kept = collector_rollouts(policy, env_cfg, kind=plan.collector, workers=plan.workers,
-                                                  rollouts=plan.rollouts, seed=plan.seed, max_steps=steps, keep=keep)
+                                                  rollouts=plan.rollouts, seed=plan.seed, max_steps=steps, keep=keep,
+                                                  on_rollout=partial(_record_metrics, rows, dt))
             else:
                 env = make_env(task, setting, render=render, image_size=plan.image_size, seed=plan.seed,
                                expert_labels=expert, setting_params=params, task_names=names,
-                               **plan.env_kwargs)
+                               contact_state=True, **plan.env_kwargs)
                 reset_rng = getattr(policy, "reset_rng", None)
                 if callable(getattr(policy, "make_tensordict_primer", None)):
                     env = TransformedEnv(env, policy.make_tensordict_primer())
@@ -293,15 +317,24 @@ def evaluate(
                 scores, kept = run_rollouts(env, policy, rollouts=plan.rollouts, seed=plan.seed, max_steps=steps,
                                             keep=keep, before_rollout=reset_rng,
                                             desc=f"{label} {task}/{setting}" if progress is not None else None,
-                                            bar_position=bar_position)
+                                            bar_position=bar_position,
+                                            on_rollout=partial(_record_metrics, rows, dt))
                 env.close()
             table.add(setting, task, scores)
+            table.metrics.add(setting, task, rows)
             for i, td in enumerate(kept):
                 write_rollout_video(td, out_dir / "videos" / f"{label}_{setting}_{task}_{i}.mp4", dt)
             if progress is not None:
                 progress(f"{task}/{setting}: mean score {sum(scores) / len(scores):.3f} over {len(scores)} rollouts")
+                progress(f"{task}/{setting}: {metric_line(rows)}")
     table.save(out_dir)
+    table.metrics.save(out_dir)
     return table
+
+
+def _record_metrics(rows: list, dt: float, i: int, rollout: TensorDictBase) -> None:
+    """Store rollout ``i``'s contact metrics in ``rows[i]``."""
+    rows[i] = rollout_metrics(rollout, dt)
 
 
 def evaluate_checkpoint(checkpoint: str, schedule: str, plan: EvalPlan, latency: str, seed: int, label: str,

@@ -38,6 +38,7 @@ from torchrl.envs import TensorDictPrimer
 
 from retouch_rl.collectors import schedules as S
 from retouch_rl.collectors.latency import LatencyConfig, LatencyModel
+from retouch_rl.modules.policy_compile import InferenceOptions
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
 
 CONTROL_DT = 0.02  # the env's default control period (50 Hz); pass the env's own value
@@ -100,7 +101,10 @@ def _rows(mask: torch.Tensor) -> torch.Tensor | None:
 
 
 class MultiRatePolicy(TensorDictModuleBase):
-    """Run a ReTouch-style policy at chunk rate with intra-chunk refinement, in sim time."""
+    """Run a ReTouch-style policy at chunk rate with intra-chunk refinement, in sim time.
+
+    ``inference`` (a ``policy_compile.InferenceOptions`` or a dict of its fields ``precision``,
+    ``compile``) is set on the wrapped policy (``set_inference``): bf16 and a compiled FAE on a GPU."""
 
     def __init__(
         self,
@@ -114,11 +118,14 @@ class MultiRatePolicy(TensorDictModuleBase):
         input_keys: tuple = POLICY_INPUTS,
         validate: bool = True,
         schedule_options: S.StreamOptions | dict | None = None,
+        inference: InferenceOptions | dict | None = None,
     ) -> None:
         super().__init__()
         for name in ("full_pass", "refine", "state_spec"):
             if not callable(getattr(policy, name, None)):
                 raise ValueError(f"policy: expected an object with a {name}() method, got {type(policy).__name__}")
+        if inference is not None:
+            self._set_inference(policy, inference)
         self.policy = policy
         self.schedule = S.make_schedule(schedule, offsets, schedule_options)
         variant = getattr(getattr(policy, "cfg", None), "variant", "full")
@@ -139,6 +146,19 @@ class MultiRatePolicy(TensorDictModuleBase):
         self._state_spec = self._build_state_spec()
         self.in_keys = [Keys.PROPRIO, Keys.TACTILE_WINDOW, *self._state_keys()]
         self.out_keys = [Keys.ACTION, *self._state_keys()]
+
+    @staticmethod
+    def _set_inference(policy: torch.nn.Module, inference: InferenceOptions | dict) -> None:
+        """``inference`` (precision, compile; ``policy_compile.py``) on the wrapped policy, which
+        keeps it: every wrapper of one model shares its compiled graphs."""
+        if not isinstance(inference, InferenceOptions):
+            unknown = sorted(set(inference) - {"precision", "compile"})
+            if unknown:
+                raise ValueError(f"inference: unknown fields {unknown}; expected precision and/or compile")
+        options = inference if isinstance(inference, InferenceOptions) else InferenceOptions(**dict(inference))
+        if not callable(getattr(policy, "set_inference", None)):
+            raise ValueError(f"inference: {type(policy).__name__} has no set_inference(); pass inference=None")
+        policy.set_inference(options.precision, options.compile)
 
     # --- state spec and primer -----------------------------------------------------------
     def _build_state_spec(self) -> Composite:

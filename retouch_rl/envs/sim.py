@@ -83,6 +83,10 @@ class TactileHandSim:
         self._robot_geom = np.isin(m.geom_bodyid, list(robot_bodies))
         self.max_steps = int(round(self.task.timeout_s / self.cfg.control_dt))
         self.task.bind(self)
+        obj = getattr(self.task, "disturbed_body", None)
+        self.object_body = self.body_id(obj) if obj else None  # the task's object, for its pad-relative velocity
+        self._pad_bodies = m.geom_bodyid[[p.geom for p in self.reader.pads]]
+        self._pad_sites = np.array([p.site for p in self.reader.pads])
         self.disturbances = Disturbances(self.cfg.disturbance, m, disturbed_body(self)) if self.cfg.disturbance.active else None
         self.tactile = np.zeros(TACTILE_FRAME, np.float32)
         self.true_tactile = np.zeros(TACTILE_FRAME, np.float32)
@@ -309,6 +313,29 @@ class TactileHandSim:
         """``(5,)`` share of each pad's loaded taxels that slip (0 while the pad sticks, 1 sliding)."""
         self._check_sight("the pads' slip")
         return self.reader.slip_share.copy()
+
+    def object_velocity(self) -> np.ndarray:
+        """``(5, 3)`` velocity (m/s) of the task's object relative to each pad, at the pad's centre,
+        in the pad frame (x, y tangential, z the inward normal); zeros for a task without an object.
+
+        Privileged, for the contact metrics' slip rule: the rigid-body velocity field of the object
+        minus the pad's, both evaluated at the pad centre from MuJoCo's ``cvel`` of the last substep.
+        """
+        self._check_sight("the object's velocity")
+        if self.object_body is None:
+            return np.zeros((len(self._pad_bodies), 3))
+        sites = self._pad_sites
+        at = self.data.site_xpos[sites]  # (5, 3) pad centres, world
+        rel = self._point_velocity(self.object_body, at) - self._point_velocity(self._pad_bodies, at)
+        frames = self.data.site_xmat[sites].reshape(-1, 3, 3)  # columns: the pad axes in world
+        return np.einsum("fji,fj->fi", frames, rel)
+
+    def _point_velocity(self, body, at: np.ndarray) -> np.ndarray:
+        """World velocity of the points ``at`` (P, 3) moving with ``body`` (one id or P ids)."""
+        d, m = self.data, self.model
+        cvel = d.cvel[body]  # (rot, lin) about the subtree com of the body's root
+        origin = d.subtree_com[m.body_rootid[body]]
+        return cvel[..., 3:] + np.cross(cvel[..., :3], at - origin)
 
     def contact_force(self, geoms_a, geoms_b=None) -> float:
         """Total normal force (N) of the contacts between geom sets ``a`` and ``b`` (``b=None``:

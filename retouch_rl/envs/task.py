@@ -183,6 +183,11 @@ class Task(ABC):
         """Switch this task's own disturbance off for the rest of the episode (a pull, a push): the
         DAgger labeller asks the expert what it would do from a state without it. Default: nothing."""
 
+    def pulling(self) -> bool:
+        """True while the task's own pull acts on its object (the contact metrics' pull onset).
+        Default: no pull."""
+        return False
+
     @abstractmethod
     def evaluate(self, sim: TactileHandSim) -> TaskStatus:
         """Update and return the rubric status from the current sim state (use ``award``)."""

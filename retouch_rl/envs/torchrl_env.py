@@ -6,6 +6,8 @@ Keys (per env; a leading ``[num_envs]`` dim when ``num_envs > 1``):
 ``task_id`` (), ``score`` (), ``success`` (), ``expert_action`` (18,) with ``expert_labels=True``;
 with ``expert_chunks=True`` the DAgger label of every 16th step (``Keys.LABEL_*``: the expert's
 chunk from that state and the touch that follows it, ``envs/counterfactual.py``; zeros elsewhere);
+with ``contact_state=True`` the privileged contact state the contact metrics read (``Keys.CONTACT``:
+``pad_force`` (5, 3), ``object_velocity`` (5, 3) for a task that names its object, ``pulling`` ());
 ``action`` (18,); ``reward`` (1,) = credit gained; ``done``/``terminated``/``truncated`` (1,).
 
 The simulations are stepped in one process, one after the other: MuJoCo's step is far cheaper
@@ -46,6 +48,7 @@ class TactileHandTorchEnv(EnvBase):
         setting_params: dict | None = None,
         task_names: Sequence[str] | None = None,
         expert_chunks: bool = False,
+        contact_state: bool = False,
     ):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs: expected >= 1, got {num_envs}")
@@ -60,6 +63,8 @@ class TactileHandTorchEnv(EnvBase):
         self.image_size = int(image_size)
         self.expert_labels = bool(expert_labels)
         self.expert_chunks = bool(expert_chunks)
+        self.contact_state = bool(contact_state)
+        self.has_object = self.envs[0].sim.object_body is not None
         self.control_dt = self.envs[0].control_dt
         self.instruction = self.envs[0].instruction
         self._episodes = np.zeros(self.num_envs, dtype=np.int64)
@@ -90,6 +95,8 @@ class TactileHandTorchEnv(EnvBase):
                 Keys.LABEL_TACTILE[1]: Unbounded((*b, HORIZON, *TACTILE_FRAME), dtype=torch.float32),
                 Keys.LABEL_MASK[1]: Categorical(2, shape=(*b, HORIZON), dtype=torch.bool),
             }, shape=b)
+        if self.contact_state:
+            obs[Keys.CONTACT] = Composite(self._contact_specs(b), shape=b)
         if self.render_images:
             s = self.image_size
             obs[Keys.IMAGES] = Composite(
@@ -102,6 +109,14 @@ class TactileHandTorchEnv(EnvBase):
             {k: Categorical(2, shape=(*b, 1), dtype=torch.bool) for k in ("done", "terminated", "truncated")},
             shape=b,
         )
+
+    def _contact_specs(self, b: torch.Size) -> dict:
+        pads = (*b, TACTILE_FRAME[0], 3)
+        specs = {Keys.PAD_FORCE[1]: Unbounded(pads, dtype=torch.float32),
+                 Keys.PULLING[1]: Categorical(2, shape=b, dtype=torch.bool)}
+        if self.has_object:
+            specs[Keys.OBJECT_VELOCITY[1]] = Unbounded(pads, dtype=torch.float32)
+        return specs
 
     # ---- EnvBase hooks -------------------------------------------------------------------------
     def _set_seed(self, seed: int | None) -> None:
@@ -163,12 +178,23 @@ class TactileHandTorchEnv(EnvBase):
             data[Keys.EXPERT_ACTION] = gather([e.expert_action() for e in self.envs])
         if self.expert_chunks:
             data[Keys.LABELLED[0]] = {k: gather(v) for k, v in self._labels(sims).items()}
+        if self.contact_state:
+            data[Keys.CONTACT] = self._contact(sims, gather)
         if self.render_images:
             views = [e.images() for e in self.envs]
             data[Keys.IMAGES] = {v: gather([im[v] for im in views]) for v in VIEWS}
         td = TensorDict(data, batch_size=self.batch_size, device=self.device)
         td.set(Keys.INSTRUCTION, self._instruction_leaf())
         return td
+
+    def _contact(self, sims, gather) -> dict[str, torch.Tensor]:
+        """The privileged contact state of each sim: true pad forces, the object's pad-relative
+        velocity, and whether the task's pull acts (``Keys.CONTACT``)."""
+        out = {Keys.PAD_FORCE[1]: gather([s.true_tactile.sum(1) for s in sims]),
+               Keys.PULLING[1]: torch.tensor([s.task.pulling() for s in sims], dtype=torch.bool).reshape(self.batch_size)}
+        if self.has_object:
+            out[Keys.OBJECT_VELOCITY[1]] = gather([s.object_velocity().astype(np.float32) for s in sims])
+        return out
 
     @staticmethod
     def _labels(sims) -> dict[str, list[np.ndarray]]:
@@ -223,6 +249,7 @@ def make_env(
     setting_params: dict | None = None,
     task_names: Sequence[str] | None = None,
     expert_chunks: bool = False,
+    contact_state: bool = False,
     **kw,
 ) -> TactileHandTorchEnv:
     """A TorchRL env of ``task`` (a registered task: ``registered_tasks()``) in ``setting`` (one of
@@ -231,7 +258,8 @@ def make_env(
     ``setting_params`` overrides the setting's parameters (``Task.params``; ``retouch-rl show-env``
     lists them). ``task_names`` is the task list ``task_id`` indexes (a policy's
     ``cfg.task_names``; default ``default_task_names(task)``). ``expert_chunks`` adds the DAgger
-labels (module docstring). Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or
+labels and ``contact_state`` the privileged contact state of the contact metrics (module
+    docstring). Extra keyword arguments are ``SimConfig`` fields (e.g. ``substeps=5``) or
     ``cfg=SimConfig(...)``.
     """
     cfg = kw.pop("cfg", None) or SimConfig()
@@ -241,4 +269,5 @@ labels (module docstring). Extra keyword arguments are ``SimConfig`` fields (e.g
         raise ValueError(f"make_env: unknown options {unknown}; valid SimConfig fields: {sorted(fields)}")
     cfg = cfg.with_(**kw) if kw else cfg
     return TactileHandTorchEnv(task, setting, num_envs, render, image_size, seed, expert_labels, cfg,
-                               setting_params=setting_params, task_names=task_names, expert_chunks=expert_chunks)
+                               setting_params=setting_params, task_names=task_names, expert_chunks=expert_chunks,
+                               contact_state=contact_state)

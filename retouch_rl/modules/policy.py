@@ -34,6 +34,7 @@ from retouch_rl.modules.action_expert import ActionExpert
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.context_backbone import ContextBackbone, ScratchContextBackbone
 from retouch_rl.modules.flow_matching import sample_noise
+from retouch_rl.modules.policy_compile import InferenceOptions, autocast, compiled_passes, inference_dtype
 from retouch_rl.modules.policy_export import export_deployable, load_deployable
 from retouch_rl.modules.policy_steps import INTERMEDIATE_KEYS, build_steps, encode_context
 from retouch_rl.modules.refinement import RefinementOperator, offsets_tensor
@@ -75,7 +76,12 @@ class ReTouchPolicy(TensorDictModuleBase):
     ``backbone`` may be any object following ``ContextBackbone`` (e.g. a pretrained pi0 adapter).
     ``layout`` is the hand: its finger and taxel counts set every tactile shape and token count.
     ``steps``/``pipelines`` expose the TensorDict composition; ``set_keys`` renames the inputs.
+    ``set_inference`` picks the deployment precision and compilation (``policy_compile.py``).
     """
+
+    # float32 and eager until ``set_inference``: training and the tests see the plain math.
+    inference = InferenceOptions()
+    _passes = None  # the operator's compiled expert passes (policy_compile.CompiledPasses) or None
 
     def __init__(
         self,
@@ -108,6 +114,7 @@ class ReTouchPolicy(TensorDictModuleBase):
     def _compose(self) -> None:
         # Not submodules: the steps share the modules above, so the state_dict keys stay theirs.
         self.__dict__["_steps"], self.__dict__["_pipelines"] = build_steps(self, self._keys)
+        self._steps["refine"].operator.passes = self._passes  # one operator serves every expert step
 
     def _input_keys(self) -> list:
         k = self._keys
@@ -136,6 +143,19 @@ class ReTouchPolicy(TensorDictModuleBase):
         from retouch_rl.vla_keys import TORCHRL_VLA_KEYS
 
         return self.set_keys(**{name: TORCHRL_VLA_KEYS[key] for name, key in INPUT_KEYS.items() if key in TORCHRL_VLA_KEYS})
+
+    def set_inference(self, precision: str = "fp32", compile: str = "none") -> ReTouchPolicy:
+        """Deployment speed of ``full_pass``/``refine`` (``policy_compile.py``): ``precision`` auto |
+        bf16 | fp32 (bf16 autocast; outputs stay float32) and ``compile`` none | default |
+        reduce-overhead (the FAE's passes through ``torch.compile``, captured as CUDA graphs on CUDA).
+        The same options again keep the compiled graphs. Returns ``self``."""
+        options = InferenceOptions(precision, compile)
+        inference_dtype(options.precision, self.action_mean.device)  # bf16 on a device without it fails here
+        if options.compile != self.inference.compile:
+            self._passes = compiled_passes(self.fae, options.compile)
+            self._steps["refine"].operator.passes = self._passes
+        self.inference = options
+        return self
 
     @property
     def steps(self) -> dict[str, TensorDictModuleBase | None]:
@@ -300,8 +320,12 @@ class ReTouchPolicy(TensorDictModuleBase):
 
     def _run(self, name: str, td: TensorDict) -> TensorDict:
         """One of ``pipelines`` on ``td``, in place; the steps' intermediates never stay in ``td``."""
+        device = self.action_mean.device
+        dtype = inference_dtype(self.inference.precision, device)
         try:
-            return self._pipelines[name](td)
+            with autocast(dtype, device):
+                out = self._pipelines[name](td)
+            return out if dtype is None else _float32_outputs(out)
         finally:
             for key in INTERMEDIATE_KEYS:
                 if key in td.keys(True):
@@ -379,6 +403,21 @@ def example_inputs(cfg: PolicyConfig, batch: int = 1, seed: int = 0, layout: Tac
     td[Keys.ACTION_MASK] = torch.ones(batch, HORIZON, dtype=torch.bool)
     td[Keys.FUTURE_TACTILE] = torch.rand(batch, HORIZON, *frame, generator=g) * 2
     td[Keys.OFFSET_TACTILE_WINDOWS] = torch.rand(batch, len(REFINE_OFFSETS), HISTORY, *frame, generator=g) * 2
+    return td
+
+
+def _float32_outputs(td: TensorDict) -> TensorDict:
+    """The carried state in float32 after a bf16 call, as ``state_spec`` declares it (and callers
+    store it): the context's keys/values, the latents and the chunk."""
+    for key in (Keys.CONTEXT, Keys.LATENTS, Keys.CHUNK):
+        value = td.get(key, None)
+        if value is None:
+            continue
+        if isinstance(value, torch.Tensor):
+            if value.is_floating_point() and value.dtype != torch.float32:
+                td.set(key, value.float())
+        elif any(x.is_floating_point() and x.dtype != torch.float32 for x in value.values(True, True)):
+            td.set(key, value.apply(lambda x: x.float() if x.is_floating_point() else x))
     return td
 
 

@@ -83,9 +83,11 @@ def refine_from_tactile(
     noise: torch.Tensor,
     steps: int,
     update_latents: bool = True,
+    passes=None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``refine_chunk`` after the tactile encoder: ``tactile`` is ``fae.encode_tactile(window)``."""
-    new_latents, velocity = velocity_from_tactile(fae, context, state, tactile, latents, offset, update_latents)
+    """``refine_chunk`` after the tactile encoder: ``tactile`` is ``fae.encode_tactile(window)``;
+    ``passes`` as in ``velocity_from_tactile``."""
+    new_latents, velocity = velocity_from_tactile(fae, context, state, tactile, latents, offset, update_latents, passes)
     chunk = euler_sample(velocity, noise, steps)
     if not update_latents and latents is not None:
         new_latents = latents
@@ -100,10 +102,13 @@ def velocity_from_tactile(
     latents: torch.Tensor | None,
     offset: torch.Tensor,
     update_latents: bool = True,
+    passes=None,
 ) -> tuple[torch.Tensor, Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]:
     """The FAE's latents ``(B, S, D)`` at ``offset`` and its velocity ``v(x_t (B, 16, 18), t (B,))``
     over the cached prefix: what ``refine_from_tactile`` integrates, for samplers of their own (RTC's
-    guided one)."""
+    guided one). ``passes`` runs the two expert passes (``encode_prefix``, ``cached_velocity``):
+    ``fae`` itself by default, or their compiled form (``policy_compile.CompiledPasses``)."""
+    passes = fae if passes is None else passes
     if fae.num_slots == 0:
         slots = None
     elif not update_latents and latents is not None:
@@ -112,9 +117,9 @@ def velocity_from_tactile(
         raise ValueError("refine: the expert has no foresight queries (refinement runs the FAE, not the HAE)")
     else:
         slots = build_queries(fae.queries, latents, offset)
-    new_latents, cache = fae.encode_prefix(context, fae.prefix_from_tactile(state, tactile, slots))
+    new_latents, cache = passes.encode_prefix(context, fae.prefix_from_tactile(state, tactile, slots))
     valid = context["valid"]
-    return new_latents, lambda x, t: fae.cached_velocity(cache, valid, x, t)
+    return new_latents, lambda x, t: passes.cached_velocity(cache, valid, x, t)
 
 
 class RefinementOperator(nn.Module):
@@ -123,16 +128,18 @@ class RefinementOperator(nn.Module):
     ``forward(context, state (B, 18) normalized, window (B, 10, F, N, 3), latents (B, S, D) | None,
     offset int | (B,), noise (B, 16, 18), update_latents=True) -> (latents (B, S, D), chunk (B, 16, 18))``;
     ``from_tactile`` takes the encoded window (``fae.encode_tactile``) in its place.
-    ``ReTouchPolicy.refine`` is the TensorDict-level call, with (de)normalization.
+    ``ReTouchPolicy.refine`` is the TensorDict-level call, with (de)normalization. ``passes`` is
+    None (the expert's own passes, eager) or their compiled form (``policy_compile.CompiledPasses``).
     """
 
-    def __init__(self, fae: ActionExpert, steps: int) -> None:
+    def __init__(self, fae: ActionExpert, steps: int, passes=None) -> None:
         super().__init__()
-        self.fae, self.steps = fae, steps
+        self.fae, self.steps, self.passes = fae, steps, passes
 
     def forward(self, context, state, window, latents, offset, noise, update_latents: bool = True):
         return self.from_tactile(context, state, self.fae.encode_tactile(window), latents, offset, noise, update_latents)
 
     def from_tactile(self, context, state, tactile, latents, offset, noise, update_latents: bool = True):
         offset = offsets_tensor(offset, state.shape[0])
-        return refine_from_tactile(self.fae, context, state, tactile, latents, offset, noise, self.steps, update_latents)
+        return refine_from_tactile(self.fae, context, state, tactile, latents, offset, noise, self.steps, update_latents,
+                                   self.passes)

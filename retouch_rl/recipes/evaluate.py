@@ -7,7 +7,10 @@ a few mp4s with the tactile heat-map and the score overlaid. ``policy=expert`` s
 closed-loop experts through the same path. Latency is simulated (``latency.*``), so with fixed
 latency a run repeats exactly by seed. ``collector=multi_sync|multi_async|distributed|ray workers=N``
 runs each task's rollouts on N envs through that TorchRL collector, seeded per worker
-(``retouch_rl.collectors.evaluation``; docs/execution.md).
+(``retouch_rl.collectors.evaluation``; docs/execution.md). ``probes=[zero_taxels,shuffle_fingers,
+mask_finger,blank_images]`` also scores the checkpoint under each reliance probe on the same seeds
+(``<out>/probes/<probe>/``) and prints and saves the drops (``reliance.md`` / ``reliance.json``;
+``retouch_rl.collectors.reliance_probes``).
 """
 from __future__ import annotations
 
@@ -20,8 +23,10 @@ from retouch_rl.collectors.evaluation import EvalPlan, evaluate, resolve_setting
 from retouch_rl.collectors.latency import LatencyConfig
 from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
+from retouch_rl.collectors.reliance_probes import evaluate_probes, reliance_table, resolve_probes
 from retouch_rl.collectors.schedules import make_schedule
 from retouch_rl.envs.sensor import SensorConfig
+from retouch_rl.modules.policy_compile import InferenceOptions
 from retouch_rl.training.runtime import check_int, resolve_run_dir, setting_params
 
 POLICIES = ("retouch", "expert")
@@ -49,9 +54,11 @@ def policy_factory(cfg: DictConfig):
     latency = latency_config(cfg.latency)
     offsets = tuple(cfg.offsets) if cfg.offsets is not None else None
 
+    inference = {"precision": str(cfg.precision), "compile": str(cfg.compile)}
+
     def make():
         return MultiRatePolicy(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed),
-                               schedule_options=options)
+                               schedule_options=options, inference=inference)
 
     make()  # validates variant vs schedule now, with a clear error
     return make, f"{model.cfg.variant}-{cfg.schedule}", model.cfg.task_names
@@ -65,6 +72,16 @@ def check_config(cfg: DictConfig) -> None:
         check_int(cfg, key, minimum)
     check_int(cfg, "max_steps", 1, optional=True)
     collector_choice(cfg)
+    InferenceOptions(str(cfg.precision), str(cfg.compile))
+    if probe_names(cfg) and cfg.policy == "expert":
+        raise ValueError("probes: need policy=retouch and a checkpoint; the scripted experts read the simulator's "
+                         "state, not the observations a probe changes")
+
+
+def probe_names(cfg: DictConfig) -> list[str]:
+    """``probes``: a list or a comma-separated string of ``reliance_probes.PROBES`` names."""
+    probes = cfg.get("probes")
+    return resolve_probes(OmegaConf.to_object(probes) if OmegaConf.is_list(probes) else probes)
 
 
 def collector_choice(cfg: DictConfig) -> tuple[str, int]:
@@ -89,6 +106,12 @@ def main(cfg: DictConfig) -> Path:
         setting_params=setting_params(cfg),
     )
     plan.collector, plan.workers = collector_choice(cfg)
+    if probe_names(cfg):
+        table, probed = evaluate_probes(make, plan, label=label, probes=probe_names(cfg),
+                                        probe_finger=cfg.get("probe_finger"), progress=print)
+        print(table.markdown())
+        print(reliance_table(table, probed))
+        return plan.out_dir
     table = evaluate(make, plan, label=label, expert=cfg.policy == "expert",
                      needs_images=cfg.policy != "expert", progress=print)
     print(table.markdown())

@@ -35,6 +35,14 @@ def check_config(cfg: DictConfig) -> None:
     check_int(cfg, "seed", 0)
     check_int(cfg, "num_threads", 1, optional=True)
     check_device(cfg.device)
+    inference_options(cfg)
+
+
+def inference_options(cfg: DictConfig):
+    """``precision`` and ``compile`` (docs/runtime.md), checked."""
+    from retouch_rl.modules.policy_compile import InferenceOptions
+
+    return InferenceOptions(str(cfg.precision), str(cfg.compile))
 
 
 def check_device(name) -> None:
@@ -65,7 +73,7 @@ def main(cfg: DictConfig) -> Path:
     policy = load_policy(cfg.checkpoint)
     # A taken port fails here, before anything is written.
     server = PolicyServer(policy, str(cfg.host), int(cfg.port), int(float(cfg.max_message_mb) * 2**20),
-                          seed=int(cfg.seed), device=str(cfg.device)).start()
+                          seed=int(cfg.seed), device=str(cfg.device), inference=inference_options(cfg)).start()
     run_dir = resolve_run_dir(cfg, "serve")
     run_dir.mkdir(parents=True, exist_ok=True)
     save_config(cfg, run_dir)

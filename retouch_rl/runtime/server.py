@@ -22,6 +22,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict
 
+from retouch_rl.modules.policy_compile import InferenceOptions, warm_up
 from retouch_rl.runtime import wire
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
 
@@ -126,16 +127,26 @@ def error_reply(message: Any, err: Exception) -> dict:
 
 
 class PolicyServer:
-    """Serve ``policy`` on ``ws://host:port`` (``port=0``: a free port, read ``.port`` after ``start``)."""
+    """Serve ``policy`` on ``ws://host:port`` (``port=0``: a free port, read ``.port`` after ``start``).
+
+    ``inference`` (``policy_compile.InferenceOptions``: precision, compile) is set on the policy
+    after it moves to ``device``; with a compile mode the policy is warmed up here, so the first
+    robot's first request does not wait for the compiler."""
 
     def __init__(self, policy: torch.nn.Module, host: str = "127.0.0.1", port: int = 0,
-                 max_message_bytes: int = wire.DEFAULT_MAX_BYTES, seed: int = 0, device: str = "cpu") -> None:
+                 max_message_bytes: int = wire.DEFAULT_MAX_BYTES, seed: int = 0, device: str = "cpu",
+                 inference: InferenceOptions | None = None) -> None:
         self.device = torch.device(device)
         self.policy = policy.to(self.device).eval()
+        if inference is not None:
+            self.policy.set_inference(inference.precision, inference.compile)
         self.host, self.port, self.max_bytes, self.seed = host, int(port), int(max_message_bytes), int(seed)
         self.metadata = policy_metadata(policy, self.max_bytes)
         self.requests = {"served": 0, "refused": 0, "connections": 0}
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy-server")
+        if inference is not None and inference.compile != "none":
+            # On the inference thread: CUDA-graph trees are recorded per thread.
+            self._pool.submit(warm_up, self.policy, self.device).result()
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None

@@ -327,6 +327,9 @@ class BottleGrasp(Task):
             else:
                 d.mocap_pos[self.mocap, 2] -= self.pull_rate * sim.cfg.control_dt
 
+    def pulling(self) -> bool:
+        return self.pull_state == "on"
+
     def calm(self, sim):
         """No pull from now on: the spring is unhooked and never hooks on again."""
         self.pull_state = "none"
