@@ -14,5 +14,8 @@ ray:                  # launcher=ray: where the cells run
   address: null       # null: start a local Ray cluster of num_cpus cores; auto or ray://host:port: join a cluster (work_dir must be shared)
   num_cpus: 2         # cores of the local cluster
   log_to_driver: false  # true: every cell's output on this terminal
+eval:                 # how each evaluation cell runs its rollouts
+  collector: single   # single (env.rollout in the cell) | multi_sync | multi_async | distributed | ray: TorchRL's collector over `workers` envs (seeded per worker, so other scores than single's)
+  workers: auto       # envs of that collector (auto: 1 for single, 2 for the others)
 work_dir: null        # demos, checkpoints and per-cell outputs; null: runs/benchmark/<suite>
 results_dir: null     # the tables, plots and provenance; null: results/<suite>

@@ -51,6 +51,7 @@ TINY = {
     "touch-audit": "tasks=ButtonPress settings=standard seeds=1 vision=false workers=1",
     "dataset-plot": "episodes_per_task=1",
     "run-robot": "seconds=2",
+    "benchmark": "methods=[full] tasks=[ButtonPress] suite.ci_seeds=[0] suite.probes=[zero_taxels] workers=1",
     "dagger": "rounds=1 episodes_per_round=1 max_steps=40 steps_per_round=2 batch_size=2 log_every=1 eval.rollouts=1 "
               "collector=single workers=1 eval.latency=zero",
 }

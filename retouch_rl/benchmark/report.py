@@ -16,7 +16,7 @@ TITLES = {
     "challenging": "Challenging settings (paper: ReTouch 73.1)",
     "ablation": "Ablations (paper deltas from full: -23.6, -15.2, -16.0, -7.8, -14.5)",
     "reliance": "Reliance probes of ReTouch (drop from the unprobed rollouts, paired)",
-    "contact": "Contact metrics, standard setting (mean over rollouts; n: rollouts where defined)",
+    "contact": "Contact metrics of each method's first training seed (mean over rollouts; n: rollouts where defined)",
 }
 
 

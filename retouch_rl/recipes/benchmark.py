@@ -38,6 +38,7 @@ SUITE_KEYS = ("name", "tasks", "settings", "setting_params", "episodes", "image_
 # ---- configuration ------------------------------------------------------------------------------
 def check_config(cfg: DictConfig) -> dict:
     """The run as plain data (the suite with ``tasks``/``seeds`` overridden), checked before anything runs."""
+    from retouch_rl.collectors.builders import resolve_collector
     from retouch_rl.collectors.evaluation import resolve_settings, resolve_tasks
     from retouch_rl.collectors.latency import LatencyConfig
     from retouch_rl.envs import SETTINGS, TASKS
@@ -67,6 +68,7 @@ def check_config(cfg: DictConfig) -> dict:
     check_int(cfg, "workers", 1)
     check_int(cfg, "ray.num_cpus", 1)
     check_choice(cfg, "launcher", LAUNCHERS)
+    s["collector"], s["collector_workers"] = resolve_collector(str(cfg.eval.collector), cfg.eval.workers)
     LatencyConfig.preset(str(s["latency"]))
     _check_probes(s)
     s["methods"] = [m.name for m in resolve_methods(OmegaConf.to_object(cfg.methods) if OmegaConf.is_list(cfg.methods)
@@ -164,7 +166,10 @@ def eval_cell(s: dict, m: Method, seed: int, train: str, setting: str, task: str
         "method": m.name, "train_seed": seed, "checkpoint": train, "schedule": m.schedule, "setting": setting,
         "task": task, "probe": probe,
         "rollouts": s["rollouts"], "max_steps": s["max_steps"][task], "seed": s["eval_seed"], "latency": s["latency"],
-        "image_size": s["image_size"], "setting_params": params}, deps=(train,))
+        "image_size": s["image_size"], "setting_params": params,
+        # Collector rollouts are seeded per worker, so they are part of what decides the scores.
+        **({"collector": s["collector"], "workers": s["collector_workers"]} if s["collector"] != "single" else {})},
+        deps=(train,), cpus=s["collector_workers"])
 
 
 # ---- running one cell -----------------------------------------------------------------------------
@@ -231,7 +236,8 @@ def run_eval(cell: Cell, work: Path) -> None:
         make = probed_factory(make, spec["probe"])
     plan = EvalPlan(plan={spec["setting"]: [spec["task"]]}, rollouts=spec["rollouts"], seed=spec["seed"],
                     image_size=spec["image_size"], videos=0, max_steps=spec["max_steps"], out_dir=cell.out(work),
-                    setting_params={spec["task"]: spec["setting_params"]} if spec["setting_params"] else None)
+                    setting_params={spec["task"]: spec["setting_params"]} if spec["setting_params"] else None,
+                    collector=spec.get("collector", "single"), workers=spec.get("workers", 1))
     evaluate(make, plan, label=cell.name)
 
 
