@@ -6,13 +6,13 @@ import pytest
 import torch
 from torch.distributions import Normal, kl_divergence
 
+from retouch_rl.baseline_signals import HISTORY_FRAMES, ViTacKeys, tactile_features
 from retouch_rl.data import write_synthetic_dataset
 from retouch_rl.data.history_windows import HistoryWindows, history_frames, touch_stats
 from retouch_rl.data.window_sampler import WindowIndex, WindowSampler
 from retouch_rl.modules.vitacformer import ViTacFormerConfig, ViTacFormerPolicy
 from retouch_rl.objectives.vitacformer_loss import ViTacFormerLoss
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
-from retouch_rl.touch_signal import HISTORY_FRAMES, ViTacKeys, tactile_features
 
 
 @pytest.fixture(scope="module")

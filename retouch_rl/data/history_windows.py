@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from ..baseline_signals import HISTORY_FRAMES, ViTacKeys, tactile_features, touch_dim
 from ..schema import HORIZON, STATE_DIM, STD_FLOOR, Keys
-from ..touch_signal import HISTORY_FRAMES, ViTacKeys, tactile_features, touch_dim
 from .dataset import DemoDataset
 from .format import image_field
 from .window_sampler import WindowSampler

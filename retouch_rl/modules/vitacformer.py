@@ -37,11 +37,11 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from retouch_rl.baseline_signals import HISTORY_FRAMES, ViTacKeys, touch_dim
 from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.configuration import VISION, PolicyConfig
 from retouch_rl.modules.image_tokenizers import image_tokenizer
 from retouch_rl.schema import HORIZON, STATE_DIM, STD_FLOOR, VIEWS, Keys, check_tensor
-from retouch_rl.touch_signal import HISTORY_FRAMES, ViTacKeys, touch_dim
 
 
 # --- configuration --------------------------------------------------------------------------

@@ -28,10 +28,10 @@ import torch
 from tensordict import TensorDict
 from torchrl.objectives import LossModule
 
+from retouch_rl.baseline_signals import ViTacKeys
 from retouch_rl.modules.masked_mean import masked_mean
 from retouch_rl.modules.vitacformer import ViTacFormerPolicy
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys, check_tensor
-from retouch_rl.touch_signal import ViTacKeys
 
 
 def kl_divergence(mu: torch.Tensor, log_var: torch.Tensor) -> torch.Tensor:

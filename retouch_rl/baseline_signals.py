@@ -1,8 +1,9 @@
-"""The touch signal of the history-based baselines (ViTacFormer [App. B]): per finger the resultant
-force and its temporal difference, over a 16-frame history; and the keys its windows add to ``Keys``.
+"""The keys and signals the baselines' windows add to ``schema.Keys``: ViTacFormer's touch signal
+(per finger the resultant force and its temporal difference, over a 16-frame history [App. B]) and
+its history keys, and RDP's chunk and deployment-state keys.
 
-Data (``data/history_windows.py``) and model (``modules/vitacformer.py``) share it, so neither
-imports the other.
+Data (``data/history_windows.py``, ``data/rdp_windows.py``) and model (``modules/vitacformer.py``,
+``modules/rdp.py``) share it, so neither imports the other.
 """
 from __future__ import annotations
 
@@ -21,6 +22,15 @@ class ViTacKeys:
     FUTURE_TOUCH = "future_touch"  # (16, 6F) float32, tactile_features at t+1 .. t+16
     FUTURE_TOUCH_MASK = "future_touch_mask"  # (16,) bool, False where t+1+j ran past the episode end
     PREDICTED_TOUCH = ("policy", "future_touch")  # (16, 6F) float32, the branch's prediction, normalized
+
+
+class RDPKeys:
+    """The entries RDP's windows and its deployment state add to the schema's (``Keys``)."""
+
+    TACTILE_CHUNK = "tactile_chunk"  # (16, F, N, 3) float32, the raw taxel frames at t .. t+15
+    LATENT = ("policy", "rdp_latent")  # (S, C) float32, the AT latent the slow level last sampled
+    HIDDEN = ("policy", "rdp_hidden")  # (L, H) float32, the AT decoder's GRU state after the last step
+    # The step index within the latent's window is Keys.PHASE: () int64, steps decoded from it so far.
 
 
 def touch_dim(num_fingers: int) -> int:
