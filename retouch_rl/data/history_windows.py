@@ -98,16 +98,7 @@ class HistoryWindows:
             for v in self.dataset.meta.views:
                 images[v][i] = maps[image_field(v)][t]
             task_ids[i] = ep.task_id
-        return TensorDict(
-            {
-                **{k: torch.from_numpy(x) for k, x in out.items()},
-                Keys.IMAGES: TensorDict({v: torch.from_numpy(x) for v, x in images.items()}, batch_size=[b]),
-                Keys.TASK_ID: torch.from_numpy(task_ids),
-                Keys.EPISODE: torch.as_tensor(np.asarray(episodes, dtype=np.int64)),
-                Keys.STEP: torch.as_tensor(np.asarray(starts, dtype=np.int64)),
-            },
-            batch_size=[b],
-        )
+        return window_batch(out, images, task_ids, episodes, starts)
 
     def batch(self, sampler: WindowSampler, k: int) -> TensorDict:
         """Batch ``k`` of ``sampler`` (built on this dataset's ``WindowIndex``)."""
@@ -123,3 +114,20 @@ def touch_stats(windows: HistoryWindows, split: str = "train") -> dict[str, torc
     signal = np.concatenate([windows.touch(i) for i in ids]).astype(np.float64)
     return {"touch_mean": torch.tensor(signal.mean(0), dtype=torch.float32),
             "touch_std": torch.tensor(np.maximum(signal.std(0), STD_FLOOR), dtype=torch.float32)}
+
+
+def window_batch(arrays: dict, images: dict, task_ids: np.ndarray, episodes: Sequence[int],
+                 starts: Sequence[int]) -> TensorDict:
+    """A ``(B,)`` TensorDict of filled window arrays, the views under ``Keys.IMAGES``, and where
+    each window came from (``Keys.EPISODE``, ``Keys.STEP``)."""
+    b = len(task_ids)
+    return TensorDict(
+        {
+            **{k: torch.from_numpy(x) for k, x in arrays.items()},
+            Keys.IMAGES: TensorDict({v: torch.from_numpy(x) for v, x in images.items()}, batch_size=[b]),
+            Keys.TASK_ID: torch.from_numpy(task_ids),
+            Keys.EPISODE: torch.as_tensor(np.asarray(episodes, dtype=np.int64)),
+            Keys.STEP: torch.as_tensor(np.asarray(starts, dtype=np.int64)),
+        },
+        batch_size=[b],
+    )

@@ -27,7 +27,7 @@ from ..baseline_signals import RDPKeys
 from ..schema import HORIZON, STATE_DIM, Keys
 from .dataset import DemoDataset
 from .format import image_field
-from .history_windows import history_frames
+from .history_windows import history_frames, window_batch
 from .window_sampler import WindowIndex, WindowSampler
 
 FRAMES_PER_READ = 256  # tactile frames read from an episode at a time
@@ -86,16 +86,7 @@ class RDPWindows:
             for v in self.dataset.meta.views:
                 images[v][i] = maps[image_field(v)][t]
             task_ids[i] = ep.task_id
-        return TensorDict(
-            {
-                **{k: torch.from_numpy(x) for k, x in out.items()},
-                Keys.IMAGES: TensorDict({v: torch.from_numpy(x) for v, x in images.items()}, batch_size=[b]),
-                Keys.TASK_ID: torch.from_numpy(task_ids),
-                Keys.EPISODE: torch.as_tensor(np.asarray(episodes, dtype=np.int64)),
-                Keys.STEP: torch.as_tensor(np.asarray(starts, dtype=np.int64)),
-            },
-            batch_size=[b],
-        )
+        return window_batch(out, images, task_ids, episodes, starts)
 
     def action_chunks(self, episodes: Sequence[int], starts: Sequence[int]) -> torch.Tensor:
         """Only the windows' action chunks ``(B, 16, 18)`` (no images read)."""
