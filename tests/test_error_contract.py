@@ -208,6 +208,9 @@ CASES = [
     ("serve-precision", ["serve", "checkpoint={world}/no_export", "precision=fp16"], "precision: expected one of"),
     ("benchmark-max-steps", ["benchmark", "suite=smoke", "suite.max_steps={{Nope: 3}}", "work_dir={world}/fresh"],
      "suite.max_steps: expected null"),
+    ("benchmark-stage-config", ["benchmark", "suite=smoke", "suite.model=huge", "work_dir={world}/fresh"],
+     "the tpe stage refuses its config: In 'pretrain_tpe': Could not find 'model/huge'"),
+    ("benchmark-ema-not-bool", ["benchmark", "suite=smoke", "suite.ema=3", "work_dir={world}/fresh"], "suite.ema"),
     ("benchmark-probe-settings", ["benchmark", "suite=smoke", "suite.probe_settings=[pull]", "work_dir={world}/fresh"],
      "suite.probe_settings"),
 ]

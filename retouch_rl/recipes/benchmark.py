@@ -61,9 +61,13 @@ def check_config(cfg: DictConfig) -> dict:
     for key in ("seeds", "ci_seeds"):
         if not s[key] or any(isinstance(x, bool) or not isinstance(x, int) or x < 0 for x in s[key]):
             raise ValueError(f"{key}: expected a non-empty list of integer seeds >= 0, got {s[key]!r}")
-    for key, minimum in (("episodes", 2), ("collect_workers", 1), ("image_size", 16), ("tpe_steps", 1), ("train_steps", 1), ("batch_size", 1),
-                         ("freeze_tpe_steps", 0), ("rollouts", 1), ("eval_seed", 0), ("num_threads", 1)):
+    for key, minimum in (("episodes", 2), ("collect_workers", 1), ("image_size", 16), ("tpe_steps", 1),
+                         ("train_steps", 1), ("batch_size", 1), ("freeze_tpe_steps", 0), ("rollouts", 1),
+                         ("eval_seed", 0), ("num_threads", 1)):
         check_int(cfg, f"suite.{key}", minimum)
+    for key in ("ema", "augment"):
+        if not isinstance(s[key], bool):
+            raise ValueError(f"suite.{key}: expected true or false, got {s[key]!r}")
     _check_max_steps(s)
     check_int(cfg, "workers", 1)
     check_int(cfg, "ray.num_cpus", 1)
@@ -73,7 +77,30 @@ def check_config(cfg: DictConfig) -> dict:
     _check_probes(s)
     s["methods"] = [m.name for m in resolve_methods(OmegaConf.to_object(cfg.methods) if OmegaConf.is_list(cfg.methods)
                                                     else str(cfg.methods))]
+    check_stages(s)
     return s
+
+
+def check_stages(s: dict) -> None:
+    """Each stage's command line through that recipe's own ``check_config``, for every trained
+    variant: a bad model preset or optimizer fails now, not after the demos are collected."""
+    import importlib
+
+    from hydra.errors import HydraException
+
+    from retouch_rl.recipes.quickstart import compose
+
+    plan = plan_cells(s, Path("work"), {m: s["seeds"][:1] for m in s["methods"]})
+    for cell in plan.cells.values():
+        if cell.stage in ("demos", "eval", "probe") or (cell.stage == "train" and not cell.name.endswith(
+                f"seed{s['seeds'][0]}")):
+            continue
+        recipe = {"tpe": "pretrain_tpe", "train": "train"}[cell.stage]
+        try:
+            importlib.import_module(f"retouch_rl.recipes.{recipe}").check_config(compose(recipe, stage_command(cell, Path("work"))))
+        except (ValueError, HydraException) as err:  # Hydra's own message lists the valid options over lines
+            reason = " ".join(str(err).split("Config search path")[0].split())
+            raise ValueError(f"suite: the {cell.name} stage refuses its config: {reason}") from err
 
 
 def _check_max_steps(s: dict) -> None:
@@ -195,27 +222,32 @@ def _resume(out: Path) -> list[str]:
     return ["resume=true"] if (out / "checkpoints" / "last.pt").is_file() else []
 
 
+def stage_command(cell: Cell, work: Path) -> list[str]:
+    """The overrides of a ``tpe`` or ``train`` cell's recipe (``pretrain_tpe``, ``train``)."""
+    from retouch_rl.recipes.quickstart import hydra_value
+
+    spec, data = cell.spec, f"data.dir={cell_out(work, 'demos')}"
+    common = [data, f"out_dir={cell.out(work)}", *loop_overrides(spec["steps"]), *spec["overrides"]]
+    if cell.stage == "tpe":
+        return common
+    tpe = cell_out(work, "tpe") / "encoder.safetensors"
+    return [*common, f"variant={spec['variant']}", f"tasks={hydra_value(spec['tasks'])}",
+            f"batch_size={spec['batch_size']}", f"data.task_weights={hydra_value(spec['task_weights'])}",
+            f"optim={spec['optim']}", f"freeze_tpe_steps={spec['freeze_tpe_steps']}",
+            f"ema.enabled={str(spec['ema']).lower()}", f"data.augment.enabled={str(spec['augment']).lower()}",
+            *([f"tpe_init={tpe}"] if spec["tpe_init"] else [])]
+
+
 def run_tpe(cell: Cell, work: Path) -> None:
     from retouch_rl.recipes.quickstart import run_stage
 
-    out, steps = cell.out(work), cell.spec["steps"]
-    run_stage("pretrain_tpe", [f"data.dir={cell_out(work, 'demos')}", f"out_dir={out}",
-                               *loop_overrides(steps), *cell.spec["overrides"], *_resume(out)])
+    run_stage("pretrain_tpe", [*stage_command(cell, work), *_resume(cell.out(work))])
 
 
 def run_train(cell: Cell, work: Path) -> None:
-    from retouch_rl.recipes.quickstart import hydra_value, run_stage
+    from retouch_rl.recipes.quickstart import run_stage
 
-    spec, out = cell.spec, cell.out(work)
-    tpe = cell_out(work, "tpe") / "encoder.safetensors"
-    run_stage("train", [f"data.dir={cell_out(work, 'demos')}", f"out_dir={out}",
-                        f"variant={spec['variant']}", f"tasks={hydra_value(spec['tasks'])}",
-                        f"batch_size={spec['batch_size']}", f"data.task_weights={hydra_value(spec['task_weights'])}",
-                        f"optim={spec['optim']}",
-                        f"freeze_tpe_steps={spec['freeze_tpe_steps']}", f"ema.enabled={str(spec['ema']).lower()}",
-                        f"data.augment.enabled={str(spec['augment']).lower()}",
-                        *([f"tpe_init={tpe}"] if spec["tpe_init"] else []), *loop_overrides(spec["steps"]),
-                        *spec["overrides"], *_resume(out)])
+    run_stage("train", [*stage_command(cell, work), *_resume(cell.out(work))])
 
 
 def run_eval(cell: Cell, work: Path) -> None:
