@@ -121,18 +121,24 @@ def markers(root: Path) -> dict[str, str]:
 def test_smoke_suite_on_a_local_ray_cluster_writes_the_three_tables_the_probes_and_provenance(smoke):
     root, run = smoke
     res = root / "results"
-    for name in ("main", "challenging", "ablation", "reliance"):
+    for name in ("main", "challenging", "ablation", "execution", "reliance"):
         assert (res / f"{name}.md").is_file() and (res / f"{name}.png").stat().st_size > 0
     main = (res / "main.md").read_text()
     assert all(m in main for m in ("| full |", "| pi0 |", "| pi0_tactile |", "| tactile_vla |", "83.6"))
     assert "| SpongeWipe (height) |" in (res / "challenging.md").read_text()
     ablation = (res / "ablation.md").read_text()
     assert all(f"| {m} |" in ablation for m in ("no_intra_chunk", "fixed_latents", "no_future_tactile", "nonblocking", "no_tpe"))
+    execution = (res / "execution.md").read_text()
+    assert all(f"| {m} |" in execution for m in ("full", "nonblocking", "no_intra_chunk", "temporal_ensemble", "rtc",
+                                                 "async_blend"))
+    assert "| ButtonPress |" in execution and "SpongeWipe" not in execution  # the suite's execution_tasks only
     assert all(f"| {p} |" in (res / "reliance.md").read_text()
                for p in ("zero_taxels", "shuffle_fingers", "mask_finger", "blank_images"))
     cells = json.loads((res / "cells.json").read_text())
     # full and the strongest baseline get the extra training seed; the schedule-only ablations share full's checkpoint
     assert "train/full/seed1" in cells and "train/no_intra_chunk/seed0" not in cells
+    assert "eval/rtc/seed0/standard/ButtonPress" in cells and "train/rtc/seed0" not in cells
+    assert not any(n.startswith("eval/rtc/") and "SpongeWipe" in n for n in cells)
     assert sum(1 for n in cells if n.startswith("train/") and n.endswith("seed1")) == 2
     assert all(c["commit"] and "seed" in c["spec"] or "overrides" in c["spec"] for c in cells.values())
     header = next(iter(cells.values()))
@@ -171,6 +177,8 @@ def test_a_changed_suite_on_the_same_work_dir_is_refused_in_one_line(smoke):
     ("suite.settings=[height]", "suite.settings: must include standard"),
     ("tasks=[Nope]", "tasks: unknown task"),
     ("~suite.rollouts", "suite: missing key(s) ['rollouts']"),
+    ("suite.execution_settings=[pull]", "suite.execution_settings: ['pull'] not among the evaluated settings"),
+    ("suite.execution_tasks=[BottleGrasp]", "suite.execution_tasks: ['BottleGrasp'] not among the suite's tasks"),
 ])
 def test_bad_benchmark_config_fails_in_one_line_before_anything_is_written(tmp_path, override, message):
     run = benchmark(tmp_path, override)

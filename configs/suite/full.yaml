@@ -25,4 +25,6 @@ latency: paper
 probes: [zero_taxels, shuffle_fingers, mask_finger, blank_images]
 probe_settings: [standard]
 probe_tasks: null     # null: every task of the probe settings
+execution_settings: [standard, pull]  # the execution baselines: a touch-critical task and the pull setting (BottleGrasp's)
+execution_tasks: [ButtonPress, BottleGrasp]
 num_threads: 8

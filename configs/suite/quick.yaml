@@ -28,4 +28,6 @@ latency: paper
 probes: [zero_taxels, shuffle_fingers, mask_finger, blank_images]
 probe_settings: [standard]
 probe_tasks: [ButtonPress]  # the task the policy learns at this scale: a drop can only show where there is a score
+execution_settings: [standard]  # the execution baselines on the touch-critical task the policy learns here; pull is BottleGrasp's, which it does not
+execution_tasks: [ButtonPress]
 num_threads: 2

@@ -26,4 +26,6 @@ latency: paper        # sim-time inference latency preset (paper | zero)
 probes: [zero_taxels, shuffle_fingers, mask_finger, blank_images]  # reliance probes of full (seed: the first of seeds)
 probe_settings: [standard]
 probe_tasks: null     # null: every task of the probe settings
+execution_settings: [standard]  # the execution baselines' cells (same full checkpoint, other schedules): settings, and tasks (null: the suite's)
+execution_tasks: [ButtonPress]
 num_threads: 2        # torch threads of the training cells (evaluation cells use 1)

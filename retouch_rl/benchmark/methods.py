@@ -21,7 +21,7 @@ class Method:
     name: str
     variant: str
     schedule: str = "blocking"
-    table: str = "main"  # main (ReTouch and the baselines) | ablation (ReTouch and its ablations)
+    table: str = "main"  # main (ReTouch and the baselines) | ablation (its ablations) | execution (its schedules)
     training: str = "multi_task"  # multi_task | per_task
     paper_standard: float | None = None  # the paper's macro average, standard setting, %
     paper_challenging: float | None = None  # ... over the challenging settings, %
@@ -44,7 +44,17 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("nonblocking", "full", schedule="nonblocking", table="ablation", paper_standard=75.8,
            description="non-blocking joint refinement (the full checkpoint, schedule only)"),
     Method("no_tpe", "no_tpe", table="ablation", paper_standard=69.1, description="w/o Tactile-Patch Encoder"),
+    # The field's other answers to latency inside a chunk, on the same full checkpoint (issue 14;
+    # docs/execution.md): evaluated on the suite's execution_settings/execution_tasks only.
+    Method("temporal_ensemble", "full", schedule="temporal_ensemble", table="execution",
+           description="ACT temporal ensembling (the full checkpoint)"),
+    Method("rtc", "full", schedule="rtc", table="execution", description="Real-Time Chunking (the full checkpoint)"),
+    Method("async_blend", "full", schedule="async_blend", table="execution",
+           description="LeRobot async chunk blending (the full checkpoint)"),
 )}
+
+# The execution table's rows: ReTouch's own schedules, then the execution baselines.
+EXECUTION_ROWS = ("full", "nonblocking", "no_intra_chunk", "temporal_ensemble", "rtc", "async_blend")
 
 # The paper's ablation deltas from full, in percentage points (SPEC 9: 60.0 ... 69.1 against 83.6).
 PAPER_ABLATION_DELTA = {m.name: round(m.paper_standard - 83.6, 1) for m in METHODS.values()

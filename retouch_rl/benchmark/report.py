@@ -15,6 +15,7 @@ TITLES = {
     "main": "Main table: standard setting (paper: real robot, ReTouch 83.6)",
     "challenging": "Challenging settings (paper: ReTouch 73.1)",
     "ablation": "Ablations (paper deltas from full: -23.6, -15.2, -16.0, -7.8, -14.5)",
+    "execution": "Execution schedules of one ReTouch checkpoint (its first training seed) under the paper's latency",
     "reliance": "Reliance probes of ReTouch (drop from the unprobed rollouts, paired)",
     "contact": "Contact metrics of each method's first training seed (mean over rollouts; n: rollouts where defined)",
 }

@@ -28,11 +28,12 @@ from retouch_rl.benchmark import report
 from retouch_rl.benchmark import tables as T
 from retouch_rl.benchmark.cells import Cell, Plan, cell_out, marker
 from retouch_rl.benchmark.launcher import LAUNCHERS, run_local, run_ray
-from retouch_rl.benchmark.methods import METHODS, REFERENCE, Method, baselines, resolve_methods
+from retouch_rl.benchmark.methods import EXECUTION_ROWS, METHODS, REFERENCE, Method, baselines, resolve_methods
 
 SUITE_KEYS = ("name", "tasks", "settings", "setting_params", "episodes", "image_size", "patch_size", "model", "optim",
               "collect_workers", "tpe_steps", "train_steps", "batch_size", "task_weights", "freeze_tpe_steps", "ema", "augment", "seeds", "ci_seeds",
-              "rollouts", "max_steps", "eval_seed", "latency", "probes", "probe_settings", "probe_tasks", "num_threads")
+              "rollouts", "max_steps", "eval_seed", "latency", "probes", "probe_settings", "probe_tasks", "execution_settings", "execution_tasks",
+              "num_threads")
 
 
 # ---- configuration ------------------------------------------------------------------------------
@@ -75,6 +76,7 @@ def check_config(cfg: DictConfig) -> dict:
     s["collector"], s["collector_workers"] = resolve_collector(str(cfg.eval.collector), cfg.eval.workers)
     LatencyConfig.preset(str(s["latency"]))
     _check_probes(s)
+    _check_execution(s)
     s["methods"] = [m.name for m in resolve_methods(OmegaConf.to_object(cfg.methods) if OmegaConf.is_list(cfg.methods)
                                                     else str(cfg.methods))]
     check_stages(s)
@@ -126,6 +128,20 @@ def _check_probes(s: dict) -> None:
     s["probe_tasks"] = s["tasks"] if s["probe_tasks"] is None else [t for t in s["probe_tasks"] if t in s["tasks"]]
 
 
+def _check_execution(s: dict) -> None:
+    """Where the execution baselines run: ``s["execution"]`` ``{setting: [tasks]}``, the evaluated
+    settings' tasks among ``execution_tasks`` (null: the suite's tasks)."""
+    tasks = s["tasks"] if s["execution_tasks"] is None else list(s["execution_tasks"])
+    off = [t for t in tasks if t not in s["tasks"]]
+    if off:
+        raise ValueError(f"suite.execution_tasks: {off} not among the suite's tasks {s['tasks']}")
+    off = [x for x in s["execution_settings"] or [] if x not in s["settings"]]
+    if off:
+        raise ValueError(f"suite.execution_settings: {off} not among the evaluated settings {list(s['settings'])}")
+    plan = {x: [t for t in s["settings"][x] if t in tasks] for x in s["execution_settings"] or []}
+    s["execution"] = {x: ts for x, ts in plan.items() if ts}
+
+
 def folders(cfg: DictConfig, s: dict) -> tuple[Path, Path]:
     work = Path(cfg.work_dir) if cfg.get("work_dir") else Path("runs") / "benchmark" / s["name"]
     results = Path(cfg.results_dir) if cfg.get("results_dir") else Path("results") / s["name"]
@@ -174,7 +190,7 @@ def plan_cells(s: dict, work: Path, seeds_of: dict[str, list[int]]) -> Plan:
                         "freeze_tpe_steps": s["freeze_tpe_steps"] if uses_tpe(m.variant) else 0,
                         "tpe_init": uses_tpe(m.variant), "overrides": model_overrides(s, seed)},
                         deps=(demos.name, *([tpe.name] if uses_tpe(m.variant) else [])), cpus=s["num_threads"]))
-            for setting, tasks in s["settings"].items():
+            for setting, tasks in (s["execution"] if m.table == "execution" else s["settings"]).items():
                 for task in tasks:
                     train = train_cell_name(m, seed, task if m.training == "per_task" else None)
                     plan.add(eval_cell(s, m, seed, train, setting, task))
@@ -327,6 +343,13 @@ def build_tables(results: dict, probes: dict, methods: list[Method], s: dict) ->
         out.append(T.score_table(results, main, "challenging", hard, "paper_challenging"))
     out.append(T.score_table(results, ablation, "ablation", T.columns(results, lambda x: x == "standard"),
                              "paper_standard"))
+    execution = [n for n in EXECUTION_ROWS if n in names]
+    if any(METHODS[n].table == "execution" for n in execution) and REFERENCE in results:
+        # One checkpoint under every schedule: the first seed of full, which all of these share.
+        seed = min(results[REFERENCE])
+        first = {n: {seed: results[n][seed]} for n in execution if seed in results.get(n, {})}
+        cols = [(x, t) for x, ts in s["execution"].items() for t in ts]
+        out.append(T.score_table(first, execution, "execution", cols, "paper_standard"))
     if probes and REFERENCE in results:
         base = results[REFERENCE]
         for setting in s["probe_settings"] or []:
