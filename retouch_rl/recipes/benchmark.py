@@ -190,7 +190,7 @@ def plan_cells(s: dict, work: Path, seeds_of: dict[str, list[int]]) -> Plan:
                         "freeze_tpe_steps": s["freeze_tpe_steps"] if uses_tpe(m.variant) else 0,
                         "tpe_init": uses_tpe(m.variant), "overrides": model_overrides(s, seed)},
                         deps=(demos.name, *([tpe.name] if uses_tpe(m.variant) else [])), cpus=s["num_threads"]))
-            for setting, tasks in (s["execution"] if m.table == "execution" else s["settings"]).items():
+            for setting, tasks in eval_settings(s, m).items():
                 for task in tasks:
                     train = train_cell_name(m, seed, task if m.training == "per_task" else None)
                     plan.add(eval_cell(s, m, seed, train, setting, task))
@@ -199,6 +199,15 @@ def plan_cells(s: dict, work: Path, seeds_of: dict[str, list[int]]) -> Plan:
                         for probe in s["probes"] or []:
                             plan.add(eval_cell(s, m, seed, train, setting, task, probe=probe))
     return plan
+
+
+def eval_settings(s: dict, m: Method) -> dict[str, list[str]]:
+    """Where a method is evaluated: the main table's methods on every setting (the challenging
+    table is theirs), the ablations on the standard setting (as the paper's table), the execution
+    baselines on the suite's ``execution`` cells."""
+    if m.table == "execution":
+        return s["execution"]
+    return s["settings"] if m.table == "main" else {"standard": s["settings"]["standard"]}
 
 
 def eval_cell(s: dict, m: Method, seed: int, train: str, setting: str, task: str, probe: str | None = None) -> Cell:
