@@ -9,6 +9,9 @@ defaults:
   - logger: wandb     # wandb offline + CSV; logger=csv for CSV only
   - _self_
 
+policy: retouch       # the policy family: retouch | vitacformer (the ACT-style baseline: model=<tiny|small|paper> and
+                      # model.<views|image_size|vision|patch_size|keypoints|conv_channels>; its best.pt is the lowest
+                      # eval/loss and its export is from best.pt; docs/policy.md "Running ViTacFormer")
 seed: 0               # weights, window draws, augmentation and flow-matching noise
 device: auto          # auto | cpu | cuda
 num_threads: null     # torch intra-op threads (null: torch's default); 1 is fastest on a busy CPU

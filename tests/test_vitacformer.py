@@ -197,3 +197,28 @@ def test_tiny_vitacformer_trains_on_a_synthetic_dataset(windows):
     assert np.mean(actions[-5:]) < 0.5 * np.mean(actions[:3]), actions  # not only the KL term falling
     val = loss.validation_loss(windows.batch(sampler, 1000))
     assert torch.isfinite(torch.stack([val[k] for k in ("loss_action", "loss_kl", "loss_future_touch")])).all()
+
+
+# --- export ----------------------------------------------------------------------------------
+def test_export_round_trips_weights_config_and_family(windows, tmp_path):
+    import json
+
+    policy = _policy(windows, tasks=tuple(windows.dataset.meta.tasks)).eval()
+    policy.export_deployable(tmp_path / "export")
+    meta = json.loads((tmp_path / "export" / "config.json").read_text())
+    assert meta["family"] == "vitacformer" and "sha256" in json.dumps(meta)
+    loaded = ViTacFormerPolicy.load_deployable(tmp_path / "export")
+    assert loaded.cfg == policy.cfg and loaded.cfg.task_names == tuple(windows.dataset.meta.tasks)
+    td = _batch(windows)
+    torch.testing.assert_close(loaded(td.clone())[Keys.CHUNK], policy(td.clone())[Keys.CHUNK], rtol=0, atol=0)
+
+
+def test_export_of_another_family_is_refused_by_name(windows, tmp_path):
+    from retouch_rl.modules.configuration import PolicyConfig
+    from retouch_rl.modules.policy import ReTouchPolicy
+
+    ReTouchPolicy(PolicyConfig.preset("tiny")).export_deployable(tmp_path / "retouch")
+    with pytest.raises(ValueError, match="an export of a retouch policy, expected vitacformer"):
+        ViTacFormerPolicy.load_deployable(tmp_path / "retouch")
+    with pytest.raises(ValueError, match="compile: ViTacFormer runs eagerly"):
+        _policy(windows).set_inference("fp32", "default")

@@ -9,8 +9,9 @@
 - ``ray``: ``RayCollector`` on a local Ray cluster (``pip install retouch-rl[distributed]``).
 
 Every worker gets its own env factory with its own seed (``seed + worker``, or
-``worker_seeds``), and the factory appends the policy's ``StatePrimer``, so the carried state
-exists in every worker, plus a ``worker`` entry (the worker's index) on every step, so a batch
+``worker_seeds``), and the factory appends the transforms adding the policy's
+``observation_keys`` and its ``StatePrimer``, so the inputs and the carried state exist in every
+worker, plus a ``worker`` entry (the worker's index) on every step, so a batch
 from any collector tells which worker collected each step (``segments``). The returned
 ``WorkerCollector`` forwards to the TorchRL collector, syncs weights with ``sync_weights()`` after
 an update, and turns a worker crash into an error naming the worker and its seed.
@@ -38,7 +39,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import Compose, EnvBase, TransformedEnv
 
 from retouch_rl.collectors.multirate_policy import StatePrimer
 
@@ -156,9 +157,10 @@ class EnvFactory:
     """
 
     def __init__(self, env_cfg: EnvConfig, seed: int, primer_spec: Composite | None, worker: int | None = None,
-                 index: int = 0) -> None:
+                 index: int = 0, observation_keys: tuple = ()) -> None:
         self.env_cfg, self.seed, self.primer_spec, self.worker = env_cfg, int(seed), primer_spec, worker
         self.index = index if worker is None else worker
+        self.observation_keys = tuple(observation_keys)  # what the policy reads beyond the env's keys
 
     def __call__(self) -> EnvBase:
         from retouch_rl.envs import make_env  # imported in the worker, after spawn
@@ -173,8 +175,13 @@ class EnvFactory:
             if self.worker is None:
                 raise
             raise RuntimeError(f"worker {self.worker} (env seed {self.seed}): {type(err).__name__}: {err}") from err
+        from retouch_rl.envs.torchrl_env import observation_transforms
+
+        transforms = observation_transforms(self.observation_keys)  # built here: fresh history buffers
         if self.primer_spec is not None:
-            env = TransformedEnv(env, StatePrimer(self.primer_spec.clone(), expand_specs=True))
+            transforms.append(StatePrimer(self.primer_spec.clone(), expand_specs=True))
+        if transforms:
+            env = TransformedEnv(env, Compose(*transforms))
         # State, not an observation: stored once per step, and a reset refills the same index.
         tag = StatePrimer(Composite({WORKER_KEY: Unbounded((), dtype=torch.int64)}), default_value=self.index,
                           expand_specs=True)
@@ -184,7 +191,9 @@ class EnvFactory:
 def env_factories(env_cfg: EnvConfig, policy: Any, seeds: list[int], in_workers: bool = True) -> list[EnvFactory]:
     """One factory per worker, seeded ``seeds[w]``, priming the policy's state when it has any."""
     spec = policy.state_spec() if callable(getattr(policy, "state_spec", None)) else None
-    return [EnvFactory(env_cfg, s, spec, w if in_workers else None, index=w) for w, s in enumerate(seeds)]
+    keys = tuple(getattr(policy, "observation_keys", ()))
+    return [EnvFactory(env_cfg, s, spec, w if in_workers else None, index=w, observation_keys=keys)
+            for w, s in enumerate(seeds)]
 
 
 def segments(batch: TensorDictBase) -> Iterator[tuple[int, int, TensorDictBase]]:

@@ -37,6 +37,7 @@ from torchrl.envs import EnvBase
 
 from retouch_rl.atomic import write_text_atomic
 from retouch_rl.collectors.builders import FINITE_KINDS, CollectorConfig, EnvConfig, make_collector, segments
+from retouch_rl.collectors.confidence import bootstrap_ci
 from retouch_rl.collectors.contact_metrics import METRIC_KEYS, MetricTable, metric_line, rollout_metrics
 from retouch_rl.schema import Keys
 
@@ -274,10 +275,11 @@ def evaluate(
     metrics), saved as ``scores.md/json`` and ``metrics.md/json`` in ``plan.out_dir``.
 
     A policy with ``make_tensordict_primer()`` (the multi-rate policy) gets its primer appended to
-    each env and its noise stream restarted from the rollout's seed, so runs repeat exactly.
+    each env, after the transforms adding its ``observation_keys`` (``env_transforms``), and its
+    noise stream restarted from the rollout's seed, so runs repeat exactly.
     ``expert=True`` builds the envs with ``expert_labels`` for ``retouch_rl.envs.expert_policy()``.
     """
-    from torchrl.envs import TransformedEnv
+    from torchrl.envs import Compose, TransformedEnv
 
     from retouch_rl.collectors.rollout_video import write_rollout_video
     from retouch_rl.envs import CONTROL_DT, make_env
@@ -310,8 +312,9 @@ def evaluate(
                                expert_labels=expert, setting_params=params, task_names=names,
                                contact_state=True, **plan.env_kwargs)
                 reset_rng = getattr(policy, "reset_rng", None)
-                if callable(getattr(policy, "make_tensordict_primer", None)):
-                    env = TransformedEnv(env, policy.make_tensordict_primer())
+                transforms = env_transforms(policy)
+                if transforms:
+                    env = TransformedEnv(env, Compose(*transforms))
                 dt = float(getattr(env, "control_dt", CONTROL_DT))
                 steps = plan.max_steps or max_rollout_steps(task, dt)
                 scores, kept = run_rollouts(env, policy, rollouts=plan.rollouts, seed=plan.seed, max_steps=steps,
@@ -325,11 +328,23 @@ def evaluate(
             for i, td in enumerate(kept):
                 write_rollout_video(td, out_dir / "videos" / f"{label}_{setting}_{task}_{i}.mp4", dt)
             if progress is not None:
-                progress(f"{task}/{setting}: mean score {sum(scores) / len(scores):.3f} over {len(scores)} rollouts")
+                mean, low, high = bootstrap_ci(scores)
+                progress(f"{task}/{setting}: mean score {mean:.3f} over {len(scores)} rollouts "
+                         f"(95% bootstrap interval {low:.3f} .. {high:.3f})")
                 progress(f"{task}/{setting}: {metric_line(rows)}")
     table.save(out_dir)
     table.metrics.save(out_dir)
     return table
+
+
+def env_transforms(policy) -> list:
+    """The transforms an env needs for ``policy``: ``MultiRatePolicy.env_transforms`` (its
+    observation keys' transforms, then its state primer), a bare primer, or none."""
+    if callable(getattr(policy, "env_transforms", None)):
+        return policy.env_transforms()
+    if callable(getattr(policy, "make_tensordict_primer", None)):
+        return [policy.make_tensordict_primer()]
+    return []
 
 
 def _record_metrics(rows: list, dt: float, i: int, rollout: TensorDictBase) -> None:

@@ -2,7 +2,11 @@
 
 ``MultiRatePolicy`` wraps any object with the ``ReTouchPolicy`` interface (``full_pass(td)``,
 ``refine(td, offset, update_latents)``, ``state_spec()``) and turns it into a per-step policy that
-any TorchRL collector can run. Per env and per step it:
+any TorchRL collector can run. A policy with only ``full_pass`` (a baseline such as
+``ViTacFormerPolicy``: no refinement, no latents, no state of its own) runs under the schedules
+that never refine (the execution baselines, ``no_intra_chunk``); a refining schedule refuses it.
+What such a policy reads beyond ``POLICY_INPUTS`` it names in ``observation_keys`` (forwarded
+here; the env adds them: ``envs/torchrl_env.observation_transforms``). Per env and per step it:
 
 1. lands the in-flight result whose latency has elapsed (see ``schedules`` and ``latency``);
 2. calls ``full_pass`` on the envs that start a chunk, and ``refine`` on the envs at a
@@ -121,13 +125,18 @@ class MultiRatePolicy(TensorDictModuleBase):
         inference: InferenceOptions | dict | None = None,
     ) -> None:
         super().__init__()
-        for name in ("full_pass", "refine", "state_spec"):
-            if not callable(getattr(policy, name, None)):
-                raise ValueError(f"policy: expected an object with a {name}() method, got {type(policy).__name__}")
+        if not callable(getattr(policy, "full_pass", None)):
+            raise ValueError(f"policy: expected an object with a full_pass() method, got {type(policy).__name__}")
+        self.schedule = S.make_schedule(schedule, offsets, schedule_options)
+        if self.schedule.refine_offsets and not callable(getattr(policy, "refine", None)):
+            raise ValueError(f"schedule: {schedule!r} refines inside the chunk, but {type(policy).__name__} has no "
+                             f"refine(); use a schedule without refinement: {', '.join(S.STREAM_SCHEDULES)} "
+                             "or no_intra_chunk")
         if inference is not None:
             self._set_inference(policy, inference)
         self.policy = policy
-        self.schedule = S.make_schedule(schedule, offsets, schedule_options)
+        # Env entries the wrapped policy reads besides the schema's (added by env transforms).
+        self.observation_keys = tuple(getattr(policy, "observation_keys", ()))
         variant = getattr(getattr(policy, "cfg", None), "variant", "full")
         S.check_variant(self.schedule, variant)
         self.stream = None  # the execution baselines stream full passes (execution_baselines.py)
@@ -138,13 +147,13 @@ class MultiRatePolicy(TensorDictModuleBase):
             self.stream = StreamExecution(self.schedule, policy)
         self.latency = LatencyModel(latency or LatencyConfig(), control_dt)
         self.seed = int(seed)
-        self.input_keys = tuple(input_keys)
+        self.input_keys = (*input_keys, *self.observation_keys)
         # validate=False: the wrapped policy skips its input checks (ReTouchPolicy's fast path), for
         # envs whose specs already guarantee the inputs; the results are the same bits.
         self._call = {} if validate else {"validate": False}
         self._gen: torch.Generator | None = None
         self._state_spec = self._build_state_spec()
-        self.in_keys = [Keys.PROPRIO, Keys.TACTILE_WINDOW, *self._state_keys()]
+        self.in_keys = [Keys.PROPRIO, Keys.TACTILE_WINDOW, *self.observation_keys, *self._state_keys()]
         self.out_keys = [Keys.ACTION, *self._state_keys()]
 
     @staticmethod
@@ -162,13 +171,17 @@ class MultiRatePolicy(TensorDictModuleBase):
 
     # --- state spec and primer -----------------------------------------------------------
     def _build_state_spec(self) -> Composite:
-        inner = _policy_subspec(self.policy.state_spec()).clone()
-        latents = inner[Keys.LATENTS[1]]
+        """The wrapped policy's state (none without ``state_spec()``), the chunk, the clock; the
+        pending latents only for a policy that has latents to refine."""
+        own = self.policy.state_spec() if callable(getattr(self.policy, "state_spec", None)) else Composite()
+        inner = _policy_subspec(own).clone()
         if Keys.CHUNK[1] not in inner.keys():
             inner[Keys.CHUNK[1]] = Unbounded((HORIZON, STATE_DIM))
         inner[LAST_ACTION[1]] = Unbounded((STATE_DIM,))
         inner[PENDING_CHUNK[1]] = Unbounded((HORIZON, STATE_DIM))
-        inner[PENDING_LATENTS[1]] = Unbounded(latents.shape, dtype=latents.dtype)
+        if Keys.LATENTS[1] in inner.keys():
+            latents = inner[Keys.LATENTS[1]]
+            inner[PENDING_LATENTS[1]] = Unbounded(latents.shape, dtype=latents.dtype)
         for name in S.CLOCK_FIELDS:
             dtype = S.CLOCK_DTYPES.get(name, torch.int64)
             if name == "phase":
@@ -191,6 +204,13 @@ class MultiRatePolicy(TensorDictModuleBase):
     def make_tensordict_primer(self) -> StatePrimer:
         """The primer that creates (and on reset re-zeros) the carried state, as env state."""
         return StatePrimer(self.state_spec(), expand_specs=True)
+
+    def env_transforms(self) -> list:
+        """What an env appends to run this policy: the transforms adding its ``observation_keys``
+        (``envs/torchrl_env.observation_transforms``), then the state primer."""
+        from retouch_rl.envs.torchrl_env import observation_transforms
+
+        return [*observation_transforms(self.observation_keys), self.make_tensordict_primer()]
 
     # --- noise ---------------------------------------------------------------------------
     def _noise(self, n: int) -> torch.Tensor:
@@ -247,7 +267,10 @@ class MultiRatePolicy(TensorDictModuleBase):
 
     def _land(self, state: _CarriedState, mask: torch.Tensor) -> None:
         """Swap the landed refinement results of ``mask`` envs into the current chunk and latents."""
+        inner = self._state_spec[Keys.POLICY]
         for key, pending in ((Keys.CHUNK, PENDING_CHUNK), (Keys.LATENTS, PENDING_LATENTS)):
+            if pending[1] not in inner.keys():
+                continue
             now = state.get(key[1])
             m = mask.view(-1, *([1] * (now.ndim - 1)))
             state.set(key[1], torch.where(m, state.get(pending[1]), now))

@@ -1,4 +1,4 @@
-"""Load a trained ReTouch policy for rollouts and diagnostics, without unpickling anything.
+"""Load a trained policy (any family) for rollouts and diagnostics, without unpickling anything.
 
 ``checkpoint=`` may name:
 
@@ -11,6 +11,8 @@
   file a killed save leaves, are never picked).
 
 Every file is checked against its stored sha256; every failure is one ``ValueError`` naming it.
+The policy's family (``FAMILIES``: ``retouch``, ``vitacformer``) is what the export's
+``config.json`` or the checkpoint's ``model_config`` records (``family``; none: ReTouch).
 
 A policy numbers tasks by its ``cfg.task_names`` (the task list of the data it was trained on);
 ``evaluable_tasks`` is what a recipe may roll it out on, and an env built with
@@ -25,9 +27,25 @@ from retouch_rl.integrity import load_state_checked
 from retouch_rl.layout import TactileLayout
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
+from retouch_rl.modules.policy_export import RETOUCH, export_family, stored_family
+from retouch_rl.modules.vitacformer import ViTacFormerConfig, ViTacFormerPolicy
 from retouch_rl.training.checkpoint import CheckpointMismatchError, load_checkpoint
 
 CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
+# family -> (policy class, its config from a stored dict): the class has ``load_deployable(path)``
+# and is built as ``cls(config, layout=...)`` from a training checkpoint.
+FAMILIES = {
+    RETOUCH: (ReTouchPolicy, PolicyConfig.from_stored),
+    ViTacFormerPolicy.FAMILY: (ViTacFormerPolicy, ViTacFormerConfig.from_stored),
+}
+
+
+def family_entry(name: str, source: Path):
+    """``FAMILIES[name]``, or a one-line error naming ``source`` and the known families."""
+    if name not in FAMILIES:
+        raise ValueError(f"{source}: a policy of family {name!r}, which this version cannot load; "
+                         f"known: {', '.join(FAMILIES)}")
+    return FAMILIES[name]
 
 
 def _is_export(path: Path) -> bool:
@@ -44,16 +62,16 @@ def find_in_run(run: Path, training: bool) -> Path | None:
     return files[-1] if files else None
 
 
-def load_training_checkpoint(path: Path) -> ReTouchPolicy:
-    """The full policy (with HAE and projector) from a training checkpoint file."""
+def load_training_checkpoint(path: Path):
+    """The full policy (for ReTouch with HAE and projector) from a training checkpoint file."""
     ckpt = load_checkpoint(path)
     if not isinstance(ckpt.get("model"), dict) or not isinstance(ckpt.get("model_config"), dict):
         raise CheckpointMismatchError(f"checkpoint {path}: not a policy training checkpoint "
                                       "(expected 'model' and 'model_config')")
+    cls, stored = family_entry(export_family(ckpt["model_config"]), path)
     try:
         spec = ckpt.get("layout_spec")  # absent from checkpoints written before it was stored: the built-in hand
-        policy = ReTouchPolicy(PolicyConfig.from_stored(ckpt["model_config"]),
-                               layout=TactileLayout.from_dict(spec) if spec else None)
+        policy = cls(stored(ckpt["model_config"]), layout=TactileLayout.from_dict(spec) if spec else None)
     except (TypeError, ValueError) as e:
         raise CheckpointMismatchError(f"checkpoint {path}: its model_config does not build a policy ({e})") from e
     ema = ckpt.get("ema") or {}
@@ -62,7 +80,7 @@ def load_training_checkpoint(path: Path) -> ReTouchPolicy:
     return policy.eval()
 
 
-def load_policy(path: str | Path, *, training: bool = False) -> ReTouchPolicy:
+def load_policy(path: str | Path, *, training: bool = False):
     """Load a policy from an export, a training checkpoint or a run folder (see module doc).
 
     ``training=True`` requires the HAE and projector, i.e. a training checkpoint.
@@ -82,7 +100,8 @@ def load_policy(path: str | Path, *, training: bool = False) -> ReTouchPolicy:
                 f"checkpoint: {str(path)!r} is a deployable export without the HAE and projector; "
                 "the refinement diagnostic needs the training checkpoint file"
             )
-        return ReTouchPolicy.load_deployable(path)
+        cls, _ = family_entry(stored_family(path), path / "config.json")
+        return cls.load_deployable(path)
     return load_training_checkpoint(path)
 
 

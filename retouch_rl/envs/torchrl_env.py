@@ -12,6 +12,10 @@ with ``contact_state=True`` the privileged contact state the contact metrics rea
 
 The simulations are stepped in one process, one after the other: MuJoCo's step is far cheaper
 than a process hop on two cores (``benchmarks/bench_env.py`` measures it).
+
+``observation_transforms(keys)`` adds what a policy reads beyond these keys (its
+``observation_keys``): ViTacFormer's 16-frame ``proprio_history``/``touch_history``, through
+TorchRL's ``CatFrames`` over the per-step proprio and touch signal (``TouchSignal``).
 """
 from __future__ import annotations
 
@@ -22,8 +26,9 @@ import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import CatFrames, EnvBase, Transform, UnsqueezeTransform
 
+from retouch_rl.baseline_signals import HISTORY_FRAMES, ViTacKeys, touch_dim
 from retouch_rl.envs.config import SimConfig
 from retouch_rl.envs.counterfactual import expert_chunk
 from retouch_rl.envs.gym_env import TactileHandEnv
@@ -224,6 +229,65 @@ class TactileHandTorchEnv(EnvBase):
         for env in getattr(self, "envs", []):
             env.close()
         super().close(raise_if_closed=raise_if_closed)
+
+
+# ---- derived observations ------------------------------------------------------------------------
+PROPRIO_FRAME = "proprio_frame"  # (1, 18): this step's proprio, one frame for CatFrames
+TOUCH_FRAME = "touch_frame"  # (1, 6F): this step's tactile_features
+
+
+class TouchSignal(Transform):
+    """``touch_frame`` ``(..., 1, 6F)``: ``tactile_features`` of this step's frame, i.e. each finger's
+    resultant force and its difference to the previous frame, read from the last two frames of
+    ``tactile_window`` (at an episode start the first frame repeats there: a zero difference).
+
+    The taxel sums are numpy float64 sums cast to float32 after the difference, as
+    ``HistoryWindows.touch`` computes them from the stored frames, so the deployed signal is the
+    training signal bit for bit (a recorded step's stored ``tactile`` is this step's frame).
+    """
+
+    def __init__(self) -> None:
+        super().__init__(in_keys=[Keys.TACTILE_WINDOW], out_keys=[TOUCH_FRAME])
+
+    def _apply_transform(self, window: torch.Tensor) -> torch.Tensor:
+        force = np.asarray(window[..., -2:, :, :, :].cpu().numpy(), dtype=np.float64).sum(-2)  # (..., 2, F, 3)
+        force = torch.from_numpy(force).flatten(-2)  # (..., 2, 3F)
+        signal = torch.cat([force[..., 1:, :], force[..., 1:, :] - force[..., :1, :]], -1)  # (..., 1, 6F)
+        return signal.to(torch.float32)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        window = observation_spec[Keys.TACTILE_WINDOW]
+        fingers = window.shape[-3]
+        observation_spec[TOUCH_FRAME] = Unbounded((*window.shape[:-4], 1, touch_dim(fingers)), dtype=torch.float32,
+                                                  device=window.device)
+        return observation_spec
+
+
+HISTORY_KEYS = (ViTacKeys.PROPRIO_HISTORY, ViTacKeys.TOUCH_HISTORY)
+
+
+def observation_transforms(keys: Sequence) -> list[Transform]:
+    """The env transforms that add ``keys`` (a policy's ``observation_keys``) to every step.
+
+    ViTacFormer's histories (``HISTORY_KEYS``): the step's proprio and ``TouchSignal``, stacked over
+    the last 16 steps by ``CatFrames`` (oldest first); before the episode's first step, its first
+    frame repeats (``padding="same"``), as ``HistoryWindows`` pads a training window.
+    """
+    keys = tuple(keys)
+    if not keys:
+        return []
+    unknown = [k for k in keys if k not in HISTORY_KEYS]
+    if unknown:
+        raise ValueError(f"observation_keys: no env transform adds {unknown}; known: {list(HISTORY_KEYS)}")
+    return [
+        TouchSignal(),
+        UnsqueezeTransform(dim=-2, in_keys=[Keys.PROPRIO], out_keys=[PROPRIO_FRAME]),
+        CatFrames(N=HISTORY_FRAMES, dim=-2, in_keys=[PROPRIO_FRAME, TOUCH_FRAME], out_keys=list(HISTORY_KEYS),
+                  padding="same"),
+    ]
 
 
 class CopyExpertAction(torch.nn.Module):

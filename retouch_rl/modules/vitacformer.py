@@ -58,6 +58,8 @@ class ViTacFormerConfig:
     keypoints: int = 16
     conv_channels: int = 64
     num_tasks: int = 7
+    # The task of each task id, as the training data listed them; empty: the built-in seven.
+    tasks: tuple[str, ...] = ()
     # Transformer sizes (ACT's names: encoder over the observation, decoder of the action queries).
     dim: int = 128
     heads: int = 4
@@ -72,7 +74,7 @@ class ViTacFormerConfig:
     teacher_forcing_steps: int = 5000
 
     def __post_init__(self) -> None:
-        self.views = tuple(self.views)
+        self.views, self.tasks = tuple(self.views), tuple(self.tasks)
         self.validate()
 
     def validate(self) -> None:
@@ -97,6 +99,15 @@ class ViTacFormerConfig:
                                    conv_channels=self.conv_channels, ctx_dim=self.dim)
 
     @property
+    def task_names(self) -> tuple[str, ...]:
+        """The task of each task id (``PolicyConfig.task_names``' rule)."""
+        if self.tasks:
+            return self.tasks
+        from retouch_rl.envs.task import TASKS
+
+        return tuple(TASKS)
+
+    @property
     def image_tokens(self) -> int:
         return len(self.views) * self.vision_config().tokens_per_view
 
@@ -109,6 +120,15 @@ class ViTacFormerConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_stored(cls, values: Mapping[str, Any]) -> ViTacFormerConfig:
+        """Rebuild the config saved with a checkpoint or export (``to_dict``, plus its ``family``)."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - fields - {"family"})
+        if unknown:
+            raise ValueError(f"vitacformer config: unknown fields {unknown}")
+        return cls(**{k: v for k, v in values.items() if k in fields})
 
 
 VITAC_PRESETS: dict[str, ViTacFormerConfig] = {
@@ -179,6 +199,11 @@ class ViTacFormerPolicy(TensorDictModuleBase):
     (the loss calls it). ``train_updates`` counts the loss's training calls, so the teacher-forcing
     schedule is saved and resumed with the weights.
     """
+
+    FAMILY = "vitacformer"  # the name exports, checkpoints and the train recipe's ``policy=`` use
+    # What the deployed policy reads besides the schema's observations: the env adds them
+    # (``envs/torchrl_env.observation_transforms``), as HistoryWindows holds them in training.
+    observation_keys = (ViTacKeys.PROPRIO_HISTORY, ViTacKeys.TOUCH_HISTORY)
 
     def __init__(self, cfg: ViTacFormerConfig | None = None, layout: TactileLayout | None = None) -> None:
         super().__init__()
@@ -332,18 +357,62 @@ class ViTacFormerPolicy(TensorDictModuleBase):
         chunk = self.decode_actions(memory, predicted if future_touch is None else future_touch)
         return {"actions": chunk, "future_touch": predicted, "mu": mu, "log_var": log_var}
 
-    def full_pass(self, td: TensorDict) -> TensorDict:
+    def full_pass(self, td: TensorDict, *, validate: bool = True) -> TensorDict:
         """Inference (``z = 0``, the decoder reads the predicted touch). Writes ``Keys.CHUNK`` (absolute
-        joint targets, rad) and ``ViTacKeys.PREDICTED_TOUCH``; ``td`` has batch size ``(B,)``."""
+        joint targets, rad) and ``ViTacKeys.PREDICTED_TOUCH``; ``td`` has batch size ``(B,)``.
+        ``validate`` is accepted for the collectors' call (``MultiRatePolicy``); the inputs are always checked."""
         if td.batch_dims != 1:
             raise ValueError(f"td: expected batch_size (B,), got {tuple(td.batch_size)}")
         images, task_id, proprio, touch = self.normalized_inputs(td)
         z = proprio.new_zeros(proprio.shape[0], self.cfg.latent_dim)
-        memory = self.encode(*self.embed_observation(images, task_id, proprio, touch, z))
-        predicted = self.predict_future_touch(memory)
-        td.set(Keys.CHUNK, self.denormalize_actions(self.decode_actions(memory, predicted)))
-        td.set(ViTacKeys.PREDICTED_TOUCH, predicted)
+        with self._autocast():
+            memory = self.encode(*self.embed_observation(images, task_id, proprio, touch, z))
+            predicted = self.predict_future_touch(memory)
+            chunk = self.decode_actions(memory, predicted)
+        td.set(Keys.CHUNK, self.denormalize_actions(chunk.float()))
+        td.set(ViTacKeys.PREDICTED_TOUCH, predicted.float())
         return td
+
+    # --- deployment -------------------------------------------------------------------------
+    def set_inference(self, precision: str = "fp32", compile: str = "none") -> ViTacFormerPolicy:
+        """Deployment precision of ``full_pass`` (``policy_compile.inference_dtype``: auto | bf16 |
+        fp32; outputs stay float32). It runs eagerly: ``compile`` must be ``none``."""
+        from retouch_rl.modules.policy_compile import InferenceOptions, inference_dtype
+
+        InferenceOptions(precision, compile)
+        if compile != "none":
+            raise ValueError(f"compile: ViTacFormer runs eagerly; expected none, got {compile!r}")
+        self._inference_dtype = inference_dtype(precision, self.action_mean.device)
+        return self
+
+    def _autocast(self):
+        dtype = getattr(self, "_inference_dtype", None)
+        return torch.autocast(self.action_mean.device.type, dtype=dtype or torch.float32, enabled=dtype is not None)
+
+    def export_deployable(self, path) -> Any:
+        """Every weight and statistic to ``path/`` as ``model.safetensors`` + ``config.json`` (the
+        family, config, hand and sha256), in ``ReTouchPolicy``'s format (``modules/policy_export.py``)."""
+        from retouch_rl.modules.policy_export import write_export
+
+        return write_export(path, self.state_dict(), self.cfg.to_dict(), self.layout, self.FAMILY)
+
+    @classmethod
+    def load_deployable(cls, path, layout: TactileLayout | None = None) -> ViTacFormerPolicy:
+        """The policy ``export_deployable`` wrote, in eval mode; both files are checked against the
+        sha256 ``config.json`` carries, and every failure names the file."""
+        from pathlib import Path
+
+        from retouch_rl.integrity import load_state_checked
+        from retouch_rl.modules.policy_export import read_export
+
+        config, layout, tensors = read_export(path, cls.FAMILY, layout)
+        try:
+            cfg = ViTacFormerConfig.from_stored(config)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{Path(path) / 'config.json'}: not a ViTacFormer export's config ({e})") from e
+        policy = cls(cfg, layout)
+        load_state_checked(policy, tensors, Path(path) / "model.safetensors")
+        return policy.eval()
 
     def forward(self, td: TensorDict) -> TensorDict:
         return self.full_pass(td)

@@ -1,7 +1,8 @@
 """Score a policy (or the scripted experts) by the rubric; write the paper's table and videos.
 
 ``retouch-rl evaluate checkpoint=<path> tasks=all settings=[standard,pull] rollouts=20 schedule=blocking``
-rolls the checkpoint out under the multi-rate schedule on every task and setting, prints and saves
+rolls the checkpoint (of any family the train recipe writes; a ViTacFormer one, which never refines,
+needs a schedule without refinement: ``schedule=temporal_ensemble`` is ACT's) out under the multi-rate schedule on every task and setting, prints and saves
 ``scores.md`` / ``scores.json`` (tasks as columns, mean score in %, macro average, per setting) and
 a few mp4s with the tactile heat-map and the score overlaid. ``policy=expert`` scores the scripted
 closed-loop experts through the same path. Latency is simulated (``latency.*``), so with fixed
@@ -32,8 +33,11 @@ from retouch_rl.training.runtime import check_int, resolve_run_dir, setting_para
 POLICIES = ("retouch", "expert")
 
 
-def latency_config(node: DictConfig) -> LatencyConfig:
-    """``latency.preset`` (paper | zero) or ``latency.mode`` + ``full_ms`` / ``refine_ms``."""
+def latency_config(node: DictConfig | str) -> LatencyConfig:
+    """``latency.preset`` (paper | zero), its shorthand ``latency=<preset>``, or ``latency.mode`` +
+    ``full_ms`` / ``refine_ms``."""
+    if isinstance(node, str):
+        return LatencyConfig.preset(node)
     if node.get("preset"):
         return LatencyConfig.preset(str(node.preset))
     return LatencyConfig(str(node.mode), float(node.full_ms), float(node.refine_ms))
@@ -51,6 +55,9 @@ def policy_factory(cfg: DictConfig):
     options = OmegaConf.to_container(cfg.schedule_options) if cfg.get("schedule_options") else None
     make_schedule(str(cfg.schedule), cfg.offsets, options)  # a bad schedule fails before anything loads
     model = load_policy(cfg.checkpoint)
+    if probe_names(cfg) and getattr(model, "observation_keys", ()):
+        raise ValueError(f"probes: change the observations before the policy reads them, but {type(model).__name__} "
+                         f"reads {list(model.observation_keys)}, which the env derives earlier; run it without probes")
     latency = latency_config(cfg.latency)
     offsets = tuple(cfg.offsets) if cfg.offsets is not None else None
 
@@ -60,8 +67,13 @@ def policy_factory(cfg: DictConfig):
         return MultiRatePolicy(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed),
                                schedule_options=options, inference=inference)
 
-    make()  # validates variant vs schedule now, with a clear error
-    return make, f"{model.cfg.variant}-{cfg.schedule}", model.cfg.task_names
+    make()  # validates variant (and a baseline's lack of refinement) vs schedule now, with a clear error
+    return make, f"{policy_label(model)}-{cfg.schedule}", model.cfg.task_names
+
+
+def policy_label(model) -> str:
+    """A ReTouch policy's variant, or a baseline's family (``vitacformer``)."""
+    return getattr(model.cfg, "variant", None) or model.FAMILY
 
 
 def check_config(cfg: DictConfig) -> None:

@@ -1,7 +1,9 @@
 """Print a policy preset's parameter counts per component, its token counts and deployable size.
 
-``retouch-rl model-info model=<tiny|small|paper> variant=<name>``. The model is built on PyTorch's
-``meta`` device, so even the ``paper`` preset (billions of parameters) is counted without memory.
+``retouch-rl model-info model=<tiny|small|paper> variant=<name>``; ``policy=vitacformer`` counts the
+ViTacFormer baseline's preset instead (``model.<shared vision field>`` overrides apply, as in train).
+The model is built on PyTorch's ``meta`` device, so even the ``paper`` preset (billions of
+parameters) is counted without memory.
 """
 from __future__ import annotations
 
@@ -47,5 +49,55 @@ def describe(cfg: PolicyConfig) -> str:
     return "\n".join(lines)
 
 
+def vitacformer_counts(policy) -> dict[str, int]:
+    """Parameters of ViTacFormer's parts, in the order of its pass."""
+    groups = {
+        "image tokenizer": [policy.images],
+        "task/proprio/touch embeddings": [policy.task, policy.proprio_in, policy.touch_in, policy.latent_in],
+        "CVAE style encoder (training)": [policy.style_proprio, policy.style_action, policy.style_layers,
+                                          policy.style_out],
+        "cross-modal encoder": [policy.encoder, policy.encoder_norm],
+        "future-touch branch": [policy.future_layers, policy.future_out, policy.future_in],
+        "action decoder": [policy.action_layers, policy.action_out],
+    }
+    out = {name: sum(count(m) for m in modules) for name, modules in groups.items()}
+    out["queries and positions"] = count(policy) - sum(out.values())
+    return out
+
+
+def describe_vitacformer(cfg) -> str:
+    from retouch_rl.baseline_signals import HISTORY_FRAMES
+    from retouch_rl.modules.vitacformer import ViTacFormerPolicy
+    from retouch_rl.schema import HORIZON
+
+    with torch.device("meta"):
+        policy = ViTacFormerPolicy(cfg)
+    lines = [
+        f"model vitacformer {cfg.name}  width {cfg.dim}  heads {cfg.heads}  mlp {cfg.mlp}  layers encoder "
+        f"{cfg.encoder_layers} / decoder {cfg.decoder_layers} / future touch {cfg.future_layers} / style "
+        f"{cfg.style_layers}  z {cfg.latent_dim}",
+        f"tokens: context {2 + HISTORY_FRAMES + cfg.image_tokens} (z, task, {HISTORY_FRAMES} proprio, "
+        f"{len(cfg.views)} views x {cfg.image_tokens // len(cfg.views)} image)  touch {HISTORY_FRAMES}  "
+        f"action queries {HORIZON}",
+        f"{'component':<32}{'parameters':>16}",
+    ]
+    lines += [f"{k:<32}{v:>16,}" for k, v in vitacformer_counts(policy).items()]
+    train = count(policy)
+    lines += [f"{'total (training)':<32}{train:>16,}",
+              f"{'used by full_pass (no style enc.)':<32}{train - vitacformer_counts(policy)['CVAE style encoder (training)']:>16,}"]
+    return "\n".join(lines)
+
+
+POLICIES = ("retouch", "vitacformer")
+
+
 def main(cfg: DictConfig) -> None:
+    policy = cfg.get("policy", "retouch")
+    if policy not in POLICIES:
+        raise ValueError(f"policy: expected one of {', '.join(POLICIES)}, got {policy!r}")
+    if policy == "vitacformer":
+        from retouch_rl.training.vitacformer_family import vitac_config
+
+        print(describe_vitacformer(vitac_config(cfg)))
+        return
     print(describe(PolicyConfig.from_dict(cfg.model, cfg.variant)))

@@ -11,6 +11,11 @@ run step for step (or refuses, naming the config fields that differ from the che
 anything is written: a refused run leaves the run folder as it was. Outputs in the run folder: ``config.yaml``,
 ``checkpoints/{last,final}.pt``, ``policy.safetensors`` (deployable FAE), ``loss_curves.png``, logs,
 and with ``snapshot_every`` the deployable policy along the way (``snapshots/``, for learning curves).
+
+``policy=<family>`` picks what is trained around the same ``Trainer`` (``FAMILIES``; each entry a
+``training/family.PolicyFamily``): ``retouch`` (default) or ``vitacformer``, the ACT-style baseline
+(``training/vitacformer_family.py``: its own windows, loss and held-out loss; its export is from
+``checkpoints/best.pt``, the lowest validation loss). Per-task training is ``tasks=[...]``.
 """
 from __future__ import annotations
 
@@ -28,13 +33,13 @@ from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import plain
 from retouch_rl.training.data import batches_from, heldout_batches, heldout_starts, open_dataset, train_loader
 from retouch_rl.training.ema import EMA
-from retouch_rl.training.logging import RunLogger, check_backends
+from retouch_rl.training.family import PolicyFamily, check_run_config, loop_config
+from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_validation
 from retouch_rl.training.runtime import (
     check_float,
     check_int,
-    check_loop_config,
     check_run_dir,
     resolve_run_dir,
     save_config,
@@ -42,8 +47,9 @@ from retouch_rl.training.runtime import (
     set_threads,
 )
 from retouch_rl.training.snapshots import keep_snapshot
-from retouch_rl.training.trainer import LoopConfig, Trainer, load_for_resume
+from retouch_rl.training.trainer import Trainer, load_for_resume
 from retouch_rl.training.validation import start_metrics, validation_metrics
+from retouch_rl.training.vitacformer_family import VITACFORMER
 
 
 def make_policy(cfg: DictConfig, dataset) -> ReTouchPolicy:
@@ -96,44 +102,62 @@ def make_evaluate(loss: ReTouchLoss, batches: list, seed: int, device: torch.dev
     return evaluate
 
 
+def check_retouch_config(cfg: DictConfig) -> None:
+    """ReTouch's own fields, then the shared ones."""
+    PolicyConfig.from_dict(cfg.model, cfg.variant)  # an unknown variant or field fails first
+    check_run_config(cfg)
+    check_int(cfg, "freeze_tpe_steps", 0)
+    check_float(cfg, "state_noise", 0.0)
+
+
+def family(cfg: DictConfig) -> PolicyFamily:
+    """``FAMILIES[cfg.policy]``; another name is a one-line error listing the valid ones."""
+    name = cfg.get("policy", RETOUCH_NAME)
+    if name not in FAMILIES:
+        raise ValueError(f"policy: expected one of {', '.join(FAMILIES)}, got {name!r}")
+    return FAMILIES[name]
+
+
 def check_config(cfg: DictConfig) -> None:
     """Every field, before anything is read or written (one-line errors naming the field)."""
-    from retouch_rl.envs.task import load_task_modules
+    family(cfg).check_config(cfg)
 
-    PolicyConfig.from_dict(cfg.model, cfg.variant)  # an unknown variant or field fails first
-    load_task_modules(cfg.get("task_modules"))  # a task of your own, for the run's record and its checks
-    check_loop_config(cfg)
-    check_int(cfg, "freeze_tpe_steps", 0)
-    check_int(cfg, "snapshot_every", 0, optional=True)
-    check_float(cfg, "state_noise", 0.0)
-    check_float(cfg, "ema.decay", 0.0, 1.0, high_open=True)
-    check_backends(cfg.logger)
+
+def run_record(cfg: DictConfig) -> dict:
+    """The resolved config stored in checkpoints, which a resume compares with its own. A ReTouch
+    run's has no ``policy`` entry, as before families existed, so its older checkpoints resume."""
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    if resolved.get("policy") == RETOUCH_NAME:
+        resolved.pop("policy")
+    return resolved
 
 
 def main(cfg: DictConfig) -> Path:
     check_config(cfg)
+    fam = family(cfg)
     set_threads(cfg.get("num_threads"))
     ctx = D.init_distributed(cfg.device)
     run_dir = resolve_run_dir(cfg, "train", ctx)
     resume_from = check_run_dir(run_dir, bool(cfg.resume))
     dataset = open_dataset(cfg.data)
     seed_everything(cfg.seed)
-    policy = make_policy(cfg, dataset).to(ctx.device)
-    resolved = OmegaConf.to_container(cfg, resolve=True)
+    policy = fam.make_policy(cfg, dataset).to(ctx.device)
+    resolved = run_record(cfg)
     ckpt = None
     if resume_from is not None:  # accepted or refused before the run record is touched
-        ckpt = load_for_resume(resume_from, identity(policy, dataset), ctx.world_size, resolved, bool(cfg.get("extend")))
+        ckpt = load_for_resume(resume_from, fam.identity(policy, dataset), ctx.world_size, resolved,
+                               bool(cfg.get("extend")))
     if ctx.is_main:
         save_config(cfg, run_dir)
-    logger = RunLogger(cfg.logger, run_dir, f"train-{policy.cfg.name}-{policy.cfg.variant}", enabled=ctx.is_main,
+    logger = RunLogger(cfg.logger, run_dir, fam.run_name(policy), enabled=ctx.is_main,
                        config=resolved, run_ids=ckpt.get("logger") if ckpt else None)
     try:
-        trainer = make_trainer(cfg, ctx, dataset, policy, run_dir, logger, resolved)
+        trainer = fam.make_trainer(cfg, ctx, dataset, policy, run_dir, logger, resolved)
         if ckpt is not None:
             trainer.resume(resume_from, checkpoint=ckpt, extend=bool(cfg.get("extend")))
         trainer.run()
         if ctx.is_main:
-            finish(trainer, policy, run_dir)
+            fam.finish(trainer, policy, run_dir)
         D.barrier(ctx)  # ranks leave together (see D.shutdown)
     finally:
         logger.close()
@@ -158,10 +182,7 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ReTouchPo
                           rank=ctx.rank, world_size=ctx.world_size)
     ema = EMA(policy, cfg.ema.decay) if cfg.ema.enabled else None
     return Trainer(
-        LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every, eval_every=cfg.eval_every,
-                   grad_clip=cfg.optim.grad_clip, precision=cfg.precision, progress=cfg.progress,
-                   find_unused_parameters=cfg.find_unused_parameters, check_ranks_every=cfg.check_ranks_every,
-                   best_metric=cfg.get("best_metric"), snapshot_every=int(cfg.get("snapshot_every") or 0)),
+        loop_config(cfg, cfg.get("best_metric")),
         model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=batches_from(loader),
         ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size,
         identity=identity(policy, dataset),
@@ -185,3 +206,14 @@ def finish(trainer: Trainer, policy: ReTouchPolicy, run_dir) -> None:
     plot_loss_curves(trainer.logger.history, run_dir / "loss_curves.png")
     plot_validation(trainer.logger.history, run_dir / "validation.png")
     export(policy, trainer.ema, run_dir / "policy.safetensors")
+
+
+def run_name(policy: ReTouchPolicy) -> str:
+    return f"train-{policy.cfg.name}-{policy.cfg.variant}"
+
+
+RETOUCH_NAME = "retouch"
+RETOUCH = PolicyFamily(check_config=check_retouch_config, make_policy=make_policy, identity=identity,
+                       make_trainer=make_trainer, finish=finish, run_name=run_name)
+# ``policy=<name>``: every family the recipe trains; a new one is a module and an entry here.
+FAMILIES: dict[str, PolicyFamily] = {RETOUCH_NAME: RETOUCH, "vitacformer": VITACFORMER}

@@ -1,0 +1,60 @@
+"""A policy family: what ``retouch-rl train policy=<family>`` builds around the shared ``Trainer``.
+
+The train recipe looks ``policy`` up in its ``FAMILIES`` table and runs the same steps for every
+family (check, open the data, build, resume or start, train, finish); a family supplies only the
+pieces that differ, as the fields of a ``PolicyFamily``:
+
+| field | ``fn(...) ->`` | ReTouch | ViTacFormer |
+|---|---|---|---|
+| ``check_config`` | ``(cfg) -> None`` | ``PolicyConfig`` fields, TPE freeze | preset and shared vision fields |
+| ``make_policy`` | ``(cfg, dataset) -> module`` | ``ReTouchPolicy`` + stats | ``ViTacFormerPolicy`` + stats + ``touch_stats`` |
+| ``identity`` | ``(policy, dataset) -> dict`` | what a checkpoint must match to be resumed (``Trainer.identity``) | same, ``model_config`` carries ``family`` |
+| ``make_trainer`` | ``(cfg, ctx, dataset, policy, run_dir, logger, resolved) -> Trainer`` | loss, optimizer, ``WindowLoader``, eval | loss, optimizer, ``HistoryLoader``, ``validation_loss`` |
+| ``finish`` | ``(trainer, policy, run_dir) -> None`` | plots, export of the final weights | plots, export of ``best.pt``'s weights |
+| ``run_name`` | ``(policy) -> str`` | ``train-<model>-<variant>`` | ``train-vitacformer-<model>`` |
+
+A third family is a module with its ``PolicyFamily`` and one entry in ``recipes/train.FAMILIES``.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from omegaconf import DictConfig
+
+from retouch_rl.training.trainer import LoopConfig
+
+
+@dataclass(frozen=True)
+class PolicyFamily:
+    """The family-specific steps of the train recipe (module table)."""
+
+    check_config: Callable[[DictConfig], None]
+    make_policy: Callable[[DictConfig, Any], Any]
+    identity: Callable[[Any, Any], dict]
+    make_trainer: Callable[..., Any]
+    finish: Callable[[Any, Any, Any], None]
+    run_name: Callable[[Any], str]
+
+
+def loop_config(cfg: DictConfig, best_metric: str | None) -> LoopConfig:
+    """The loop fields every family reads from the train config; ``best_metric`` is the family's."""
+    return LoopConfig(total_steps=cfg.steps, log_every=cfg.log_every, ckpt_every=cfg.ckpt_every,
+                      eval_every=cfg.eval_every, grad_clip=cfg.optim.grad_clip, precision=cfg.precision,
+                      progress=cfg.progress, find_unused_parameters=cfg.find_unused_parameters,
+                      check_ranks_every=cfg.check_ranks_every, best_metric=best_metric,
+                      snapshot_every=int(cfg.get("snapshot_every") or 0))
+
+
+def check_run_config(cfg: DictConfig) -> None:
+    """The fields every family reads the same way (one-line errors naming the field)."""
+    from retouch_rl.envs.task import load_task_modules
+    from retouch_rl.training.logging import check_backends
+    from retouch_rl.training.runtime import check_float, check_int, check_loop_config
+
+    load_task_modules(cfg.get("task_modules"))  # a task of your own, for the run's record and its checks
+    check_loop_config(cfg)
+    check_int(cfg, "snapshot_every", 0, optional=True)
+    check_float(cfg, "ema.decay", 0.0, 1.0, high_open=True)
+    check_backends(cfg.logger)
