@@ -1,7 +1,7 @@
 """The methods of the paper's three tables, as (trained variant, execution schedule) pairs [SPEC 9].
 
-A method names what is trained (a ``PolicyConfig`` variant) and how it is run (a multi-rate
-schedule). Methods that share a variant share its checkpoint: ``no_intra_chunk`` and
+A method names what is trained (a policy family of ``retouch-rl train policy=<family>`` and, for
+ReTouch, a ``PolicyConfig`` variant) and how it is run (a multi-rate schedule). Methods that share a variant share its checkpoint: ``no_intra_chunk`` and
 ``nonblocking`` are the ``full`` checkpoint run differently, as the paper's ablations are.
 
 ``training`` is ``multi_task`` (one policy over every task of the suite, as the paper trains
@@ -23,18 +23,27 @@ class Method:
     schedule: str = "blocking"
     table: str = "main"  # main (ReTouch and the baselines) | ablation (its ablations) | execution (its schedules)
     training: str = "multi_task"  # multi_task | per_task
+    policy: str = "retouch"  # the train recipe's family (recipes/train.FAMILIES)
     paper_standard: float | None = None  # the paper's macro average, standard setting, %
     paper_challenging: float | None = None  # ... over the challenging settings, %
     description: str = ""
+
+    @property
+    def trained(self) -> str:
+        """The name of what is trained: the variant for ReTouch, else the family (train cells' names)."""
+        return self.variant if self.policy == "retouch" else self.policy
 
 
 REFERENCE = "full"  # the method the ablation deltas and the seed intervals are taken against
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("full", "full", table="main", paper_standard=83.6, paper_challenging=73.1, description="ReTouch"),
-    Method("pi0", "pi0", description="pi0: no touch"),
-    Method("pi0_tactile", "pi0_tactile", description="pi0 + tactile: current frame in the state"),
-    Method("tactile_vla", "tactile_vla", paper_standard=65.2, description="Tactile-VLA"),
+    Method("pi0", "pi0", paper_standard=45.6, description="pi0: no touch"),
+    Method("pi0_tactile", "pi0_tactile", paper_standard=43.8, description="pi0 + tactile: current frame in the state"),
+    Method("tactile_vla", "tactile_vla", paper_standard=65.2, paper_challenging=35.0, description="Tactile-VLA"),
+    Method("vitacformer", "full", schedule="temporal_ensemble", training="per_task", policy="vitacformer",
+           paper_standard=33.1, paper_challenging=7.8,
+           description="ViTacFormer: ACT-style, per task, ACT temporal ensembling (modules/vitacformer.py)"),
     Method("no_intra_chunk", "full", schedule="no_intra_chunk", table="ablation", paper_standard=60.0,
            description="w/o intra-chunk refinement (the full checkpoint, one full pass per chunk)"),
     Method("fixed_latents", "fixed_latents", table="ablation", paper_standard=68.4,

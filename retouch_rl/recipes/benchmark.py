@@ -154,20 +154,22 @@ def model_overrides(s: dict, seed: int) -> list[str]:
             f"num_threads={s['num_threads']}", *([f"model.patch_size={s['patch_size']}"] if s["patch_size"] else [])]
 
 
-def loop_overrides(steps: int) -> list[str]:
-    """Logging and checkpoints of a training cell: a kill loses at most a quarter of its steps."""
+def loop_overrides(steps: int, keep_best: bool = False) -> list[str]:
+    """Logging and checkpoints of a training cell: a kill loses at most a quarter of its steps.
+    ``keep_best`` (a family that deploys its lowest validation loss): an evaluation at every checkpoint."""
     log = math.gcd(10, steps)
-    return [f"steps={steps}", f"log_every={log}", f"ckpt_every={max(log, steps // 4 // log * log)}", f"eval_every={steps}"]
+    ckpt = max(log, steps // 4 // log * log)
+    return [f"steps={steps}", f"log_every={log}", f"ckpt_every={ckpt}", f"eval_every={ckpt if keep_best else steps}"]
 
 
-def uses_tpe(variant: str) -> bool:
+def uses_tpe(m: Method) -> bool:
     from retouch_rl.modules.configuration import VARIANTS
 
-    return VARIANTS[variant].tactile == "tpe"
+    return m.policy == "retouch" and VARIANTS[m.variant].tactile == "tpe"
 
 
 def train_cell_name(m: Method, seed: int, task: str | None) -> str:
-    return f"train/{m.variant}/{task}/seed{seed}" if task else f"train/{m.variant}/seed{seed}"
+    return f"train/{m.trained}/{task}/seed{seed}" if task else f"train/{m.trained}/seed{seed}"
 
 
 def plan_cells(s: dict, work: Path, seeds_of: dict[str, list[int]]) -> Plan:
@@ -185,11 +187,12 @@ def plan_cells(s: dict, work: Path, seeds_of: dict[str, list[int]]) -> Plan:
                 train = train_cell_name(m, seed, task)
                 if train not in plan.cells:
                     plan.add(Cell(train, "train", {
-                        "variant": m.variant, "tasks": [task] if task else None, "steps": s["train_steps"],
+                        "variant": m.variant, **({} if m.policy == "retouch" else {"policy": m.policy}),
+                        "tasks": [task] if task else None, "steps": s["train_steps"],
                         "batch_size": s["batch_size"], "task_weights": s["task_weights"], "optim": s["optim"], "ema": s["ema"], "augment": s["augment"],
-                        "freeze_tpe_steps": s["freeze_tpe_steps"] if uses_tpe(m.variant) else 0,
-                        "tpe_init": uses_tpe(m.variant), "overrides": model_overrides(s, seed)},
-                        deps=(demos.name, *([tpe.name] if uses_tpe(m.variant) else [])), cpus=s["num_threads"]))
+                        "freeze_tpe_steps": s["freeze_tpe_steps"] if uses_tpe(m) else 0,
+                        "tpe_init": uses_tpe(m), "overrides": model_overrides(s, seed)},
+                        deps=(demos.name, *([tpe.name] if uses_tpe(m) else [])), cpus=s["num_threads"]))
             for setting, tasks in eval_settings(s, m).items():
                 for task in tasks:
                     train = train_cell_name(m, seed, task if m.training == "per_task" else None)
@@ -252,11 +255,13 @@ def stage_command(cell: Cell, work: Path) -> list[str]:
     from retouch_rl.recipes.quickstart import hydra_value
 
     spec, data = cell.spec, f"data.dir={cell_out(work, 'demos')}"
-    common = [data, f"out_dir={cell.out(work)}", *loop_overrides(spec["steps"]), *spec["overrides"]]
+    common = [data, f"out_dir={cell.out(work)}", *loop_overrides(spec["steps"], keep_best="policy" in spec),
+              *spec["overrides"]]
     if cell.stage == "tpe":
         return common
     tpe = cell_out(work, "tpe") / "encoder.safetensors"
-    return [*common, f"variant={spec['variant']}", f"tasks={hydra_value(spec['tasks'])}",
+    return [*common, *([f"policy={spec['policy']}"] if "policy" in spec else []), f"variant={spec['variant']}",
+            f"tasks={hydra_value(spec['tasks'])}",
             f"batch_size={spec['batch_size']}", f"data.task_weights={hydra_value(spec['task_weights'])}",
             f"optim={spec['optim']}", f"freeze_tpe_steps={spec['freeze_tpe_steps']}",
             f"ema.enabled={str(spec['ema']).lower()}", f"data.augment.enabled={str(spec['augment']).lower()}",
