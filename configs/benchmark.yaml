@@ -5,7 +5,7 @@
 defaults:
   - suite: quick      # smoke (CI, < 3 min) | quick (<= 150 min on 2 cores) | full (the paper's scale, GPUs and clusters)
   - _self_
-methods: all          # all, or a list of full pi0 pi0_tactile tactile_vla no_intra_chunk fixed_latents no_future_tactile nonblocking no_tpe temporal_ensemble rtc async_blend (full is always run)
+methods: all          # all, or a list of full pi0 pi0_tactile tactile_vla vitacformer rdp no_intra_chunk fixed_latents no_future_tactile nonblocking no_tpe temporal_ensemble rtc async_blend (full is always run)
 tasks: null           # null: the suite's tasks; or a list [ButtonPress,SpongeWipe]
 seeds: null           # null: the suite's training seeds of every method; or a list [0]
 launcher: local       # local (training here, evaluations in `workers` processes) | ray (every cell a Ray task)

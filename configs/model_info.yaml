@@ -5,4 +5,4 @@ defaults:
   - model: small      # tiny | small | paper
   - variant: full     # full | no_tpe | no_future_tactile | fixed_latents | pi0 | pi0_tactile | tactile_vla
   - _self_
-policy: retouch       # retouch | vitacformer (its preset of the same name; variant is ReTouch's)
+policy: retouch       # retouch | vitacformer | rdp (its preset of the same name; variant is ReTouch's)

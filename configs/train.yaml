@@ -9,9 +9,12 @@ defaults:
   - logger: wandb     # wandb offline + CSV; logger=csv for CSV only
   - _self_
 
-policy: retouch       # the policy family: retouch | vitacformer (the ACT-style baseline: model=<tiny|small|paper> and
-                      # model.<views|image_size|vision|patch_size|keypoints|conv_channels>; its best.pt is the lowest
-                      # eval/loss and its export is from best.pt; docs/policy.md "Running ViTacFormer")
+policy: retouch       # the policy family: retouch | vitacformer | rdp. The baselines take model=<tiny|small|paper> and
+                      # model.<views|image_size|vision|patch_size|keypoints|conv_channels>. vitacformer: best.pt is the
+                      # lowest eval/loss and the export is from it; rdp: two stages, EMA weights exported (docs/policy.md)
+rdp:                  # policy=rdp only (training/rdp_family.py); other RDPConfig fields: +rdp.<field>=...
+  tokenizer_steps: null  # stage-1 (Asymmetric Tokenizer) updates of `steps`, a multiple of log_every; null: half
+  kl_weight: 1.0e-6   # App. B: L1 + 1e-6 KL
 seed: 0               # weights, window draws, augmentation and flow-matching noise
 device: auto          # auto | cpu | cuda
 num_threads: null     # torch intra-op threads (null: torch's default); 1 is fastest on a busy CPU

@@ -124,7 +124,8 @@ def test_smoke_suite_on_a_local_ray_cluster_writes_the_three_tables_the_probes_a
     for name in ("main", "challenging", "ablation", "execution", "reliance"):
         assert (res / f"{name}.md").is_file() and (res / f"{name}.png").stat().st_size > 0
     main = (res / "main.md").read_text()
-    assert all(m in main for m in ("| full |", "| pi0 |", "| pi0_tactile |", "| tactile_vla |", "| vitacformer |", "83.6"))
+    assert all(m in main for m in ("| full |", "| pi0 |", "| pi0_tactile |", "| tactile_vla |", "| vitacformer |", "| rdp |",
+                                   "83.6"))
     assert "| SpongeWipe (height) |" in (res / "challenging.md").read_text()
     ablation = (res / "ablation.md").read_text()
     assert all(f"| {m} |" in ablation for m in ("no_intra_chunk", "fixed_latents", "no_future_tactile", "nonblocking", "no_tpe"))
@@ -141,6 +142,7 @@ def test_smoke_suite_on_a_local_ray_cluster_writes_the_three_tables_the_probes_a
     # ViTacFormer is trained per task, by its own family, and keeps its lowest validation loss
     assert {"train/vitacformer/ButtonPress/seed0", "train/vitacformer/SpongeWipe/seed0"} <= set(cells)
     assert cells["train/vitacformer/ButtonPress/seed0"]["spec"]["policy"] == "vitacformer"
+    assert cells["train/rdp/SpongeWipe/seed0"]["spec"]["policy"] == "rdp"
     assert not any(n.startswith("eval/rtc/") and "SpongeWipe" in n for n in cells)
     assert sum(1 for n in cells if n.startswith("train/") and n.endswith("seed1")) == 2
     assert all(c["commit"] and "seed" in c["spec"] or "overrides" in c["spec"] for c in cells.values())

@@ -16,7 +16,7 @@ from retouch_rl.data.rdp_windows import RDPWindows, tactile_frames
 from retouch_rl.data.window_sampler import WindowIndex, WindowSampler
 from retouch_rl.modules.rdp import RDPConfig, RDPPolicy
 from retouch_rl.modules.tactile_pca import TactilePCA, fit_tactile_pca
-from retouch_rl.objectives.rdp_loss import AsymmetricTokenizerLoss, LatentDiffusionLoss, latent_stats
+from retouch_rl.objectives.rdp_loss import AsymmetricTokenizerLoss, LatentDiffusionLoss, RDPLoss, latent_stats
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
 
 pytest.importorskip("diffusers")  # the LDP's schedulers: the ``baselines`` extra (in ``dev``)
@@ -278,6 +278,33 @@ def test_config_and_policy_refuse_bad_values(windows, pca):
         LatentDiffusionLoss(policy)(_batch(windows))
     with pytest.raises(ValueError, match=r"tactile: missing, expected shape \(B, 5, 120, 3\)"):
         policy.touch_embedding(_batch(windows).exclude(Keys.TACTILE))
+
+
+def test_config_round_trips_through_its_stored_form_and_names_its_tasks():
+    cfg = RDPConfig.preset("tiny", num_tasks=2, tasks=["ButtonPress", "SpongeWipe"])
+    assert cfg.tasks == ("ButtonPress", "SpongeWipe") and cfg.task_names == cfg.tasks
+    assert RDPConfig.from_stored({**cfg.to_dict(), "family": "rdp"}) == cfg
+    assert len(RDPConfig.preset("tiny").task_names) == 7  # no names stored: the built-in tasks
+    with pytest.raises(ValueError, match=r"rdp.tasks: expected num_tasks=3 names \(or none\)"):
+        RDPConfig.preset("tiny", num_tasks=3, tasks=("ButtonPress",))
+    with pytest.raises(ValueError, match=r"rdp config: unknown fields \['dim'\]"):
+        RDPConfig.from_stored({**cfg.to_dict(), "dim": 8})
+
+
+def test_rdp_loss_is_the_loss_of_the_policys_stage(windows, pca):
+    policy = _policy(windows, pca)
+    loss, td = RDPLoss(policy, seed=3), _batch(windows)
+    first = loss(td)
+    assert sorted(k for k in first.keys() if k.startswith("loss_")) == ["loss_action", "loss_kl"]
+    assert first["stage"].item() == 1.0
+    policy.enter_diffusion_stage(latent_stats(policy, windows.action_chunk_batches("train")))
+    second = loss(td)
+    assert sorted(k for k in second.keys() if k.startswith("loss_")) == ["loss_diffusion"]
+    assert int(policy.stage) == 2 and second["stage"].item() == 2.0
+    torch.testing.assert_close(second["loss_diffusion"], LatentDiffusionLoss(policy, seed=4)(td)["loss_diffusion"])
+    policy.stage.fill_(3)
+    with pytest.raises(ValueError, match="rdp stage: expected 1 or 2, got 3"):
+        loss(td)
 
 
 # --- training ---------------------------------------------------------------------------------

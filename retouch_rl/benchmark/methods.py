@@ -44,6 +44,8 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("vitacformer", "full", schedule="temporal_ensemble", training="per_task", policy="vitacformer",
            paper_standard=33.1, paper_challenging=7.8,
            description="ViTacFormer: ACT-style, per task, ACT temporal ensembling (modules/vitacformer.py)"),
+    Method("rdp", "full", training="per_task", policy="rdp", paper_standard=31.6, paper_challenging=10.0,
+           description="RDP: slow-fast, per task, its own clock (collectors/rdp_execution.py)"),
     Method("no_intra_chunk", "full", schedule="no_intra_chunk", table="ablation", paper_standard=60.0,
            description="w/o intra-chunk refinement (the full checkpoint, one full pass per chunk)"),
     Method("fixed_latents", "fixed_latents", table="ablation", paper_standard=68.4,

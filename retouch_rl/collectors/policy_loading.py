@@ -11,7 +11,7 @@
   file a killed save leaves, are never picked).
 
 Every file is checked against its stored sha256; every failure is one ``ValueError`` naming it.
-The policy's family (``FAMILIES``: ``retouch``, ``vitacformer``) is what the export's
+The policy's family (``FAMILIES``: ``retouch``, ``vitacformer``, ``rdp``) is what the export's
 ``config.json`` or the checkpoint's ``model_config`` records (``family``; none: ReTouch).
 
 A policy numbers tasks by its ``cfg.task_names`` (the task list of the data it was trained on);
@@ -28,6 +28,7 @@ from retouch_rl.layout import TactileLayout
 from retouch_rl.modules.configuration import PolicyConfig
 from retouch_rl.modules.policy import ReTouchPolicy
 from retouch_rl.modules.policy_export import RETOUCH, export_family, stored_family
+from retouch_rl.modules.rdp import RDPConfig, RDPPolicy
 from retouch_rl.modules.vitacformer import ViTacFormerConfig, ViTacFormerPolicy
 from retouch_rl.training.checkpoint import CheckpointMismatchError, load_checkpoint
 
@@ -37,6 +38,7 @@ CHECKPOINT_SUFFIXES = (".pt", ".pth", ".ckpt")
 FAMILIES = {
     RETOUCH: (ReTouchPolicy, PolicyConfig.from_stored),
     ViTacFormerPolicy.FAMILY: (ViTacFormerPolicy, ViTacFormerConfig.from_stored),
+    RDPPolicy.FAMILY: (RDPPolicy, RDPConfig.from_stored),
 }
 
 

@@ -101,10 +101,15 @@ class RDPWindows:
         """Batch ``k`` of ``sampler`` (built on this dataset's ``WindowIndex``)."""
         return self.read(*sampler.index.locate(sampler.batch(k)))
 
-    def action_chunk_batches(self, split: str = "train", batch_size: int = 256) -> Iterator[torch.Tensor]:
-        """The action chunks ``(B, 16, 18)`` of every window of ``split``, ``batch_size`` at a time,
-        for ``objectives/rdp_loss.latent_stats``."""
+    def action_chunk_batches(self, split: str = "train", batch_size: int = 256,
+                             tasks: Sequence[str] | None = None) -> Iterator[torch.Tensor]:
+        """The action chunks ``(B, 16, 18)`` of every window of ``split`` (of the episodes of
+        ``tasks``; None: all), ``batch_size`` at a time, for ``objectives/rdp_loss.latent_stats``."""
         ids = _split_ids(self.dataset, split, "latent statistics need its episodes")
+        if tasks is not None:
+            ids = [i for i in ids if self.dataset.episodes[i].task in tasks]
+            if not ids:
+                raise ValueError(f"tasks: {list(tasks)} have no episode in the {split!r} split of {self.dataset.root}")
         if batch_size < 1:
             raise ValueError(f"batch_size: expected windows per batch >= 1, got {batch_size}")
         return self._chunk_batches(WindowIndex.build(self.dataset, ids), batch_size)

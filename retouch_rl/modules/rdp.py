@@ -26,6 +26,10 @@ Deployment: ``forward`` is one control step. Every ``slow_every`` steps ``slow_s
 latent (a 16-step window; steps 13 .. 15 are never executed, RDP's margin for the slow level's
 latency), and every step ``fast_step`` decodes one action from the held latent and the current
 touch. The LDP is deployed with EMA weights (``training/ema.py``; see ``rdp_diffusion.py``).
+``forward`` keeps no time: under the simulated latency of the rollouts the two levels run on their
+own clocks in ``collectors/rdp_execution.py``. The train recipe's two stages are
+``training/rdp_family.py``; ``export_deployable`` / ``load_deployable`` use the family export format
+(``modules/policy_export.py``).
 """
 from __future__ import annotations
 
@@ -69,6 +73,8 @@ class RDPConfig:
     conv_channels: int = 64
     image_dim: int = 64
     num_tasks: int = 7
+    # The task of each task id, as the training data listed them; empty: the built-in seven.
+    tasks: tuple[str, ...] = ()
     task_dim: int = 16
     tactile_dim: int = PCA_DIM  # PCA components per finger [App. B]
     # Asymmetric Tokenizer (RDP's sizes): stride-2 convs, posterior and post-quant widths, GRU decoder.
@@ -89,7 +95,7 @@ class RDPConfig:
     slow_every: int = 13  # control steps between latent refreshes [App. B]
 
     def __post_init__(self) -> None:
-        self.views, self.down_dims = tuple(self.views), tuple(self.down_dims)
+        self.views, self.down_dims, self.tasks = tuple(self.views), tuple(self.down_dims), tuple(self.tasks)
         self.validate()
 
     def validate(self) -> None:
@@ -121,11 +127,22 @@ class RDPConfig:
                              f"got {self.slow_every}")
         if self.vision not in VISION:
             raise ValueError(f"rdp.vision: expected one of {VISION}, got {self.vision!r}")
+        if self.tasks and len(self.tasks) != self.num_tasks:
+            raise ValueError(f"rdp.tasks: expected num_tasks={self.num_tasks} names (or none), got {list(self.tasks)}")
         self.vision_config()  # the tokenizer's own checks (image_size a multiple of patch_size, ...)
 
     @property
     def latent_steps(self) -> int:
         return HORIZON // 2**self.at_layers
+
+    @property
+    def task_names(self) -> tuple[str, ...]:
+        """The task of each task id (``PolicyConfig.task_names``' rule)."""
+        if self.tasks:
+            return self.tasks
+        from retouch_rl.envs.task import TASKS
+
+        return tuple(TASKS)
 
     def vision_config(self) -> PolicyConfig:
         """The ``PolicyConfig`` the shared image tokenizer reads (its vision fields, ``ctx_dim = image_dim``)."""
@@ -142,6 +159,15 @@ class RDPConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_stored(cls, values: Mapping[str, Any]) -> RDPConfig:
+        """Rebuild the config saved with a checkpoint or export (``to_dict``, plus its ``family``)."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - fields - {"family"})
+        if unknown:
+            raise ValueError(f"rdp config: unknown fields {unknown}")
+        return cls(**{k: v for k, v in values.items() if k in fields})
 
 
 RDP_PRESETS: dict[str, RDPConfig] = {
@@ -165,12 +191,20 @@ class RDPPolicy(TensorDictModuleBase):
     ``(B, S, C)``, ``RDPKeys.HIDDEN`` ``(B, L, H)``, ``Keys.PHASE`` ``(B,)``; writes ``Keys.ACTION``
     ``(B, 18)`` absolute joint targets (rad) and the new state. A missing state (the first step of a
     rollout) counts as due for a refresh.
+
+    The ``stage`` buffer is the training stage the policy is in (1: the AT, 2: the LDP on the frozen
+    AT; ``objectives/rdp_loss.RDPLoss`` reads it): it travels with checkpoints, so a resumed run
+    continues in its stage, and an export names a policy whose LDP was never trained.
     """
+
+    FAMILY = "rdp"  # the name exports, checkpoints and the train recipe's ``policy=`` use
+    TOKENIZER_STAGE, DIFFUSION_STAGE = 1, 2
 
     action_mean: torch.Tensor
     action_std: torch.Tensor
     proprio_mean: torch.Tensor
     proprio_std: torch.Tensor
+    stage: torch.Tensor
 
     def __init__(self, cfg: RDPConfig | None = None, layout: TactileLayout | None = None, seed: int = 0) -> None:
         super().__init__()
@@ -192,7 +226,21 @@ class RDPPolicy(TensorDictModuleBase):
         for name in ("action", "proprio"):
             self.register_buffer(f"{name}_mean", torch.zeros(STATE_DIM))
             self.register_buffer(f"{name}_std", torch.ones(STATE_DIM))
-        self.generator = torch.Generator().manual_seed(seed)  # the slow level's sampling noise
+        self.register_buffer("stage", torch.tensor(self.TOKENIZER_STAGE))
+        self.seed = int(seed)
+        self._generator: torch.Generator | None = None  # the slow level's own sampling noise (``generator``)
+
+    @property
+    def generator(self) -> torch.Generator:
+        """The slow level's sampling noise when a call passes none, seeded by ``seed`` on first use."""
+        if self._generator is None:
+            self._generator = torch.Generator().manual_seed(self.seed)
+        return self._generator
+
+    def __getstate__(self) -> dict:
+        # A torch.Generator does not cross into collector workers (its state breaks the shared-memory
+        # pickling of a spawned worker); a copy restarts its stream from ``seed``.
+        return {**self.__dict__, "_generator": None}
 
     # --- normalization ----------------------------------------------------------------------
     def set_pca(self, pca: TactilePCA) -> None:
@@ -221,6 +269,11 @@ class RDPPolicy(TensorDictModuleBase):
         """Per-channel latent statistics of the trained AT (``objectives/rdp_loss.latent_stats``), before stage 2."""
         self.diffusion.set_latent_normalization(stats)
 
+    def enter_diffusion_stage(self, stats: Mapping[str, torch.Tensor]) -> None:
+        """The stage boundary: the trained AT's latent statistics set, ``stage`` = 2 (the AT frozen)."""
+        self.set_latent_normalization(stats)
+        self.stage.fill_(self.DIFFUSION_STAGE)
+
     def normalize_actions(self, actions: torch.Tensor) -> torch.Tensor:
         return (actions - self.action_mean) / self.action_std
 
@@ -234,6 +287,36 @@ class RDPPolicy(TensorDictModuleBase):
         """The two training stages' parameters: ``tokenizer`` (stage 1, the AT) and ``diffusion``
         (stage 2, the LDP with its image tokenizer); the PCA has none."""
         return {"tokenizer": list(self.tokenizer.parameters()), "diffusion": list(self.diffusion.parameters())}
+
+    # --- export ---------------------------------------------------------------------------
+    def export_deployable(self, path) -> Any:
+        """Every weight and statistic to ``path/`` as ``model.safetensors`` + ``config.json`` (the
+        family, config, hand and sha256), in ``ReTouchPolicy``'s format (``modules/policy_export.py``)."""
+        from retouch_rl.modules.policy_export import write_export
+
+        return write_export(path, self.state_dict(), self.cfg.to_dict(), self.layout, self.FAMILY)
+
+    @classmethod
+    def load_deployable(cls, path, layout: TactileLayout | None = None) -> RDPPolicy:
+        """The policy ``export_deployable`` wrote, in eval mode; both files are checked against the
+        sha256 ``config.json`` carries, and an export whose PCA or LDP was never fitted is refused."""
+        from pathlib import Path
+
+        from retouch_rl.integrity import load_state_checked
+        from retouch_rl.modules.policy_export import read_export
+
+        config, layout, tensors = read_export(path, cls.FAMILY, layout)
+        try:
+            cfg = RDPConfig.from_stored(config)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{Path(path) / 'config.json'}: not an RDP export's config ({e})") from e
+        policy = cls(cfg, layout)
+        load_state_checked(policy, tensors, Path(path) / "model.safetensors")
+        if not bool(policy.pca.fitted) or int(policy.stage) != cls.DIFFUSION_STAGE:
+            raise ValueError(f"{Path(path) / 'model.safetensors'}: an RDP export before its stage 2 (tactile "
+                             f"pca fitted: {bool(policy.pca.fitted)}, stage {int(policy.stage)}); export after the "
+                             "LDP stage")
+        return policy.eval()
 
     # --- inputs -----------------------------------------------------------------------------
     def _get(self, td: TensorDict, key, shape: tuple) -> torch.Tensor:

@@ -17,8 +17,9 @@ schedule and the samplers are diffusers' (``DDPMScheduler`` for training, ``DDIM
 
 Latents are diffused in normalized units (``latent_mean`` / ``latent_std`` per channel, fitted on
 the frozen AT's posterior means over the training windows), as RDP normalizes its latent actions.
-Deployment uses the EMA weights of this module [App. B]: the stage-2 recipe keeps a
-``training/ema.py`` ``EMA`` of the policy and deploys ``ema.swapped_into(policy)``.
+Deployment uses the EMA weights of this module [App. B]: the train recipe (``training/rdp_family.py``)
+restarts a ``training/ema.py`` ``EMA`` of the policy at the stage boundary and exports
+``ema.swapped_into(policy)``.
 """
 from __future__ import annotations
 

@@ -21,6 +21,10 @@ Stage 2, the Latent Diffusion Policy (``LatentDiffusionLoss``), on the final AT,
 Between the stages ``latent_stats`` gives the per-channel statistics of the trained AT's latents
 that stage 2 normalizes with (``RDPPolicy.set_latent_normalization``).
 
+The train recipe's single run of ``steps`` updates (``training/rdp_family.py``) uses ``RDPLoss``,
+which is stage 1's or stage 2's loss as the policy's ``stage`` buffer says; the boundary (the
+latent statistics, ``stage`` = 2) is ``RDPPolicy.enter_diffusion_stage``.
+
 Every ``loss_*`` entry is already weighted: each stage's total is the sum of its ``loss_*`` terms.
 ``seed`` fixes the posterior noise (stage 1) and the diffusion steps and noise (stage 2).
 """
@@ -93,6 +97,38 @@ class LatentDiffusionLoss(LossModule):
         latent = p.diffusion_targets(td)
         loss = p.diffusion.denoise_loss(latent, p.observation(td), self.generator)
         return TensorDict({"loss_diffusion": loss}, batch_size=[])
+
+
+class RDPLoss(LossModule):
+    """The loss of the policy's current training stage (``policy.stage``): ``AsymmetricTokenizerLoss``
+    at stage 1, ``LatentDiffusionLoss`` at stage 2, each with its own seeded generator (``at_seed``,
+    ``ldp_seed``) so the two noise streams checkpoint and resume apart. Adds ``stage`` (logged)."""
+
+    def __init__(self, policy: RDPPolicy, *, kl_weight: float = KL_WEIGHT, seed: int = 0) -> None:
+        super().__init__()
+        self.policy = policy
+        self.tokenizer_loss = AsymmetricTokenizerLoss(policy, kl_weight=kl_weight, seed=seed)
+        self.diffusion_loss = LatentDiffusionLoss(policy, seed=seed + 1)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def generators(self) -> dict[str, torch.Generator]:
+        """The named noise streams, for the trainer's checkpoints."""
+        return {"rdp_tokenizer": self.tokenizer_loss.generator, "rdp_diffusion": self.diffusion_loss.generator}
+
+    def forward(self, td: TensorDict) -> TensorDict:
+        stage = int(self.policy.stage)
+        if stage == RDPPolicy.TOKENIZER_STAGE:
+            out = self.tokenizer_loss(td)
+        elif stage == RDPPolicy.DIFFUSION_STAGE:
+            out = self.diffusion_loss(td)
+        else:
+            raise ValueError(f"rdp stage: expected {RDPPolicy.TOKENIZER_STAGE} or {RDPPolicy.DIFFUSION_STAGE}, "
+                             f"got {stage}")
+        out.set("stage", torch.tensor(float(stage)))
+        return out
 
 
 @torch.no_grad()

@@ -281,17 +281,14 @@ def run_train(cell: Cell, work: Path) -> None:
 
 
 def run_eval(cell: Cell, work: Path) -> None:
-    from functools import partial
-
+    from retouch_rl.collectors.deployment import policy_maker
     from retouch_rl.collectors.evaluation import EvalPlan, evaluate
     from retouch_rl.collectors.latency import LatencyConfig
-    from retouch_rl.collectors.multirate_policy import MultiRatePolicy
     from retouch_rl.collectors.policy_loading import load_policy
 
     spec = cell.spec
     model = load_policy(cell_out(work, spec["checkpoint"]) / "policy.safetensors")
-    make = partial(MultiRatePolicy, model, spec["schedule"], latency=LatencyConfig.preset(spec["latency"]),
-                   seed=spec["seed"])
+    make = policy_maker(model, spec["schedule"], latency=LatencyConfig.preset(spec["latency"]), seed=spec["seed"])
     if spec["probe"]:
         from retouch_rl.collectors.reliance_probes import probed_factory
 

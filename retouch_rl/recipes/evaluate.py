@@ -20,9 +20,9 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from retouch_rl.collectors.builders import resolve_collector
+from retouch_rl.collectors.deployment import OWN_CLOCK, policy_maker
 from retouch_rl.collectors.evaluation import EvalPlan, evaluate, resolve_settings, resolve_tasks
 from retouch_rl.collectors.latency import LatencyConfig
-from retouch_rl.collectors.multirate_policy import MultiRatePolicy
 from retouch_rl.collectors.policy_loading import load_policy
 from retouch_rl.collectors.reliance_probes import evaluate_probes, reliance_table, resolve_probes
 from retouch_rl.collectors.schedules import make_schedule
@@ -61,14 +61,11 @@ def policy_factory(cfg: DictConfig):
     latency = latency_config(cfg.latency)
     offsets = tuple(cfg.offsets) if cfg.offsets is not None else None
 
-    inference = {"precision": str(cfg.precision), "compile": str(cfg.compile)}
-
-    def make():
-        return MultiRatePolicy(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed),
-                               schedule_options=options, inference=inference)
-
-    make()  # validates variant (and a baseline's lack of refinement) vs schedule now, with a clear error
-    return make, f"{policy_label(model)}-{cfg.schedule}", model.cfg.task_names
+    inference = InferenceOptions(str(cfg.precision), str(cfg.compile))
+    make = policy_maker(model, str(cfg.schedule), offsets=offsets, latency=latency, seed=int(cfg.seed),
+                        schedule_options=options, inference=inference)
+    own_clock = getattr(model, "FAMILY", "retouch") in OWN_CLOCK
+    return make, policy_label(model) if own_clock else f"{policy_label(model)}-{cfg.schedule}", model.cfg.task_names
 
 
 def policy_label(model) -> str:

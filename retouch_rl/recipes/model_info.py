@@ -88,16 +88,25 @@ def describe_vitacformer(cfg) -> str:
     return "\n".join(lines)
 
 
-POLICIES = ("retouch", "vitacformer")
+def _vitacformer(cfg: DictConfig) -> str:
+    from retouch_rl.training.vitacformer_family import vitac_config
+
+    return describe_vitacformer(vitac_config(cfg))
+
+
+def _rdp(cfg: DictConfig) -> str:
+    from retouch_rl.training.rdp_family import describe_rdp, rdp_config
+
+    return describe_rdp(rdp_config(cfg))
+
+
+# ``policy=<family>`` -> its description (the train recipe's families).
+POLICIES = {"retouch": lambda cfg: describe(PolicyConfig.from_dict(cfg.model, cfg.variant)),
+            "vitacformer": _vitacformer, "rdp": _rdp}
 
 
 def main(cfg: DictConfig) -> None:
     policy = cfg.get("policy", "retouch")
     if policy not in POLICIES:
         raise ValueError(f"policy: expected one of {', '.join(POLICIES)}, got {policy!r}")
-    if policy == "vitacformer":
-        from retouch_rl.training.vitacformer_family import vitac_config
-
-        print(describe_vitacformer(vitac_config(cfg)))
-        return
-    print(describe(PolicyConfig.from_dict(cfg.model, cfg.variant)))
+    print(POLICIES[policy](cfg))

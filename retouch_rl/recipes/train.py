@@ -13,9 +13,11 @@ anything is written: a refused run leaves the run folder as it was. Outputs in t
 and with ``snapshot_every`` the deployable policy along the way (``snapshots/``, for learning curves).
 
 ``policy=<family>`` picks what is trained around the same ``Trainer`` (``FAMILIES``; each entry a
-``training/family.PolicyFamily``): ``retouch`` (default) or ``vitacformer``, the ACT-style baseline
+``training/family.PolicyFamily``): ``retouch`` (default); ``vitacformer``, the ACT-style baseline
 (``training/vitacformer_family.py``: its own windows, loss and held-out loss; its export is from
-``checkpoints/best.pt``, the lowest validation loss). Per-task training is ``tasks=[...]``.
+``checkpoints/best.pt``, the lowest validation loss); ``rdp``, Reactive Diffusion Policy
+(``training/rdp_family.py``: the Asymmetric Tokenizer for ``rdp.tokenizer_steps``, then the latent
+diffusion, EMA weights exported). Per-task training is ``tasks=[...]``.
 """
 from __future__ import annotations
 
@@ -37,6 +39,7 @@ from retouch_rl.training.family import PolicyFamily, check_run_config, loop_conf
 from retouch_rl.training.logging import RunLogger
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves, plot_validation
+from retouch_rl.training.rdp_family import RDP
 from retouch_rl.training.runtime import (
     check_float,
     check_int,
@@ -125,8 +128,11 @@ def check_config(cfg: DictConfig) -> None:
 
 def run_record(cfg: DictConfig) -> dict:
     """The resolved config stored in checkpoints, which a resume compares with its own. A ReTouch
-    run's has no ``policy`` entry, as before families existed, so its older checkpoints resume."""
+    run's has no ``policy`` entry, as before families existed, and only an RDP run's has the ``rdp``
+    node, so checkpoints written before either existed resume."""
     resolved = OmegaConf.to_container(cfg, resolve=True)
+    if resolved.get("policy") != "rdp":
+        resolved.pop("rdp", None)
     if resolved.get("policy") == RETOUCH_NAME:
         resolved.pop("policy")
     return resolved
@@ -216,4 +222,4 @@ RETOUCH_NAME = "retouch"
 RETOUCH = PolicyFamily(check_config=check_retouch_config, make_policy=make_policy, identity=identity,
                        make_trainer=make_trainer, finish=finish, run_name=run_name)
 # ``policy=<name>``: every family the recipe trains; a new one is a module and an entry here.
-FAMILIES: dict[str, PolicyFamily] = {RETOUCH_NAME: RETOUCH, "vitacformer": VITACFORMER}
+FAMILIES: dict[str, PolicyFamily] = {RETOUCH_NAME: RETOUCH, "vitacformer": VITACFORMER, "rdp": RDP}
