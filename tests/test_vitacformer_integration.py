@@ -160,10 +160,12 @@ def _one_line(excinfo) -> str:
 
 
 @pytest.mark.parametrize("override, match", [
-    ("policy=rdp_typo", "policy: expected one of retouch, vitacformer"),
+    ("policy=rdp_typo", "policy: expected one of retouch, vitacformer, rdp"),
     ("model.ctx_dim=96", "model.ctx_dim: not a ViTacFormer field"),
     ("variant=pi0", "variant: policy=vitacformer has no variants"),
     ("state_noise=0.5", "state_noise: a ReTouch option"),
+    ("data.key_names=torchrl", "data.key_names: policy=vitacformer reads its windows in our names"),
+    ("data.tactile_augment.dropout=0.1", "data.tactile_augment: .* policy=vitacformer reads touch histories"),
 ])
 def test_bad_train_config_fails_in_one_line(data_dir, tmp_path, override, match):
     cfg = config(data_dir, tmp_path / "bad", override)

@@ -58,3 +58,37 @@ def check_run_config(cfg: DictConfig) -> None:
     check_int(cfg, "snapshot_every", 0, optional=True)
     check_float(cfg, "ema.decay", 0.0, 1.0, high_open=True)
     check_backends(cfg.logger)
+
+
+# --- what the baselines' families share --------------------------------------------------------
+def check_baseline_config(cfg: DictConfig, family: str, reads: str) -> None:
+    """A baseline ``family``'s run refuses ReTouch-only settings it would ignore (``reads``: what it
+    reads instead of ReTouch's tactile windows, for the message), then the shared fields."""
+    from omegaconf import OmegaConf
+
+    if cfg.variant.name != "full":
+        raise ValueError(f"variant: policy={family} has no variants (they are ReTouch's), got {cfg.variant.name!r}")
+    for key, off in (("tpe_init", None), ("state_noise", 0.0)):
+        if OmegaConf.select(cfg, key) not in (off, 0):
+            raise ValueError(f"{key}: a ReTouch option; policy={family} expects {off}, got {OmegaConf.select(cfg, key)!r}")
+    if cfg.data.get("key_names", "ours") != "ours":
+        raise ValueError(f"data.key_names: policy={family} reads its windows in our names, got {cfg.data.key_names!r}")
+    tactile = cfg.data.get("tactile_augment") or {}
+    if any(v for v in tactile.values()):
+        raise ValueError(f"data.tactile_augment: acts on ReTouch's tactile windows; policy={family} reads {reads}, "
+                         f"so set every field to 0, got {dict(tactile)}")
+    check_run_config(cfg)
+
+
+def baseline_identity(policy: Any, dataset: Any) -> dict:
+    """What a checkpoint must match to be resumed; ``model_config`` records the family, which
+    ``collectors/policy_loading`` reads."""
+    from retouch_rl.training.checkpoint import plain
+
+    return {"model_config": plain({**policy.cfg.to_dict(), "family": policy.FAMILY}),
+            "layout": dataset.layout.fingerprint(), "split_id": dataset.split_id,
+            "layout_spec": dataset.layout.to_dict()}
+
+
+def baseline_run_name(policy: Any) -> str:
+    return f"train-{policy.FAMILY}-{policy.cfg.name}"

@@ -53,7 +53,13 @@ from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import plain
 from retouch_rl.training.data import train_loader
 from retouch_rl.training.ema import EMA
-from retouch_rl.training.family import PolicyFamily, check_run_config, loop_config
+from retouch_rl.training.family import (
+    PolicyFamily,
+    baseline_identity,
+    baseline_run_name,
+    check_baseline_config,
+    loop_config,
+)
 from retouch_rl.training.plots import plot_loss_curves
 from retouch_rl.training.schedule import WarmupCosine, make_scheduler
 from retouch_rl.training.snapshots import keep_snapshot
@@ -138,18 +144,7 @@ def check_config(cfg: DictConfig) -> None:
     if cfg.get("extend") and rdp_node(cfg).get("tokenizer_steps") is None:
         raise ValueError("rdp.tokenizer_steps: extend=true would move the default stage boundary (half of steps); "
                          "set rdp.tokenizer_steps to the run's boundary")
-    if cfg.variant.name != "full":
-        raise ValueError(f"variant: policy=rdp has no variants (they are ReTouch's), got {cfg.variant.name!r}")
-    for key, off in (("tpe_init", None), ("state_noise", 0.0)):
-        if OmegaConf.select(cfg, key) not in (off, 0):
-            raise ValueError(f"{key}: a ReTouch option; policy=rdp expects {off}, got {OmegaConf.select(cfg, key)!r}")
-    if cfg.data.get("key_names", "ours") != "ours":
-        raise ValueError(f"data.key_names: policy=rdp reads its windows in our names, got {cfg.data.key_names!r}")
-    tactile = cfg.data.get("tactile_augment") or {}
-    if any(v for v in tactile.values()):
-        raise ValueError("data.tactile_augment: acts on ReTouch's tactile windows; policy=rdp reads raw frames "
-                         f"through its PCA, so set every field to 0, got {dict(tactile)}")
-    check_run_config(cfg)
+    check_baseline_config(cfg, "rdp", "raw frames through its PCA")
 
 
 def make_policy(cfg: DictConfig, dataset) -> RDPPolicy:
@@ -160,18 +155,6 @@ def make_policy(cfg: DictConfig, dataset) -> RDPPolicy:
     policy.set_pca(pca)
     print(pca.report())
     return policy
-
-
-def identity(policy: RDPPolicy, dataset) -> dict:
-    """What a checkpoint must match to be resumed; ``model_config`` records the family, which
-    ``collectors/policy_loading`` reads."""
-    return {"model_config": plain({**policy.cfg.to_dict(), "family": policy.FAMILY}),
-            "layout": dataset.layout.fingerprint(), "split_id": dataset.split_id,
-            "layout_spec": dataset.layout.to_dict()}
-
-
-def run_name(policy: RDPPolicy) -> str:
-    return f"train-{policy.FAMILY}-{policy.cfg.name}"
 
 
 # --- optimizer -------------------------------------------------------------------------------
@@ -283,7 +266,7 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: RDPPolicy
         loop_config(cfg, None),
         model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler,
         make_batches=HistoryLoader(base, windows).batches,
-        ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size, identity=identity(policy, dataset),
+        ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size, identity=baseline_identity(policy, dataset),
         ema=ema, generators=loss.generators,
         evaluate=make_evaluate(loss, heldout_batches(windows, cfg.batch_size, cfg.eval_batches, tasks), cfg.seed,
                                ctx.device),
@@ -335,5 +318,5 @@ def describe_rdp(cfg: RDPConfig) -> str:
     return "\n".join(lines)
 
 
-RDP = PolicyFamily(check_config=check_config, make_policy=make_policy, identity=identity,
-                   make_trainer=make_trainer, finish=finish, run_name=run_name)
+RDP = PolicyFamily(check_config=check_config, make_policy=make_policy, identity=baseline_identity,
+                   make_trainer=make_trainer, finish=finish, run_name=baseline_run_name)

@@ -33,7 +33,13 @@ from retouch_rl.training import distributed as D
 from retouch_rl.training.checkpoint import load_checkpoint, plain
 from retouch_rl.training.data import train_loader
 from retouch_rl.training.ema import EMA
-from retouch_rl.training.family import PolicyFamily, check_run_config, loop_config
+from retouch_rl.training.family import (
+    PolicyFamily,
+    baseline_identity,
+    baseline_run_name,
+    check_baseline_config,
+    loop_config,
+)
 from retouch_rl.training.optim import build_optimizer
 from retouch_rl.training.plots import plot_loss_curves
 from retouch_rl.training.snapshots import keep_snapshot
@@ -69,37 +75,13 @@ def vitac_config(cfg: DictConfig, dataset=None) -> ViTacFormerConfig:
 def check_config(cfg: DictConfig) -> None:
     """The ViTacFormer run's fields; a ReTouch-only setting that would be ignored is refused."""
     vitac_config(cfg)
-    if cfg.variant.name != "full":
-        raise ValueError(f"variant: policy=vitacformer has no variants (they are ReTouch's), got {cfg.variant.name!r}")
-    for key, off in (("tpe_init", None), ("state_noise", 0.0)):
-        if OmegaConf.select(cfg, key) not in (off, 0):
-            raise ValueError(f"{key}: a ReTouch option; policy=vitacformer expects {off}, got {OmegaConf.select(cfg, key)!r}")
-    if cfg.data.get("key_names", "ours") != "ours":
-        raise ValueError(f"data.key_names: policy=vitacformer reads its history windows in our names, got "
-                         f"{cfg.data.key_names!r}")
-    tactile = cfg.data.get("tactile_augment") or {}
-    if any(v for v in tactile.values()):
-        raise ValueError("data.tactile_augment: acts on ReTouch's tactile windows; policy=vitacformer reads touch "
-                         f"histories, so set every field to 0, got {dict(tactile)}")
-    check_run_config(cfg)
+    check_baseline_config(cfg, "vitacformer", "touch histories")
 
 
 def make_policy(cfg: DictConfig, dataset) -> ViTacFormerPolicy:
     policy = ViTacFormerPolicy(vitac_config(cfg, dataset), layout=dataset.layout)
     policy.set_normalization(dataset.stats, touch_stats(HistoryWindows(dataset)))
     return policy
-
-
-def identity(policy: ViTacFormerPolicy, dataset) -> dict:
-    """What a checkpoint must match to be resumed; ``model_config`` records the family, which
-    ``collectors/policy_loading`` reads."""
-    return {"model_config": plain({**policy.cfg.to_dict(), "family": policy.FAMILY}),
-            "layout": dataset.layout.fingerprint(), "split_id": dataset.split_id,
-            "layout_spec": dataset.layout.to_dict()}
-
-
-def run_name(policy: ViTacFormerPolicy) -> str:
-    return f"train-{policy.FAMILY}-{policy.cfg.name}"
 
 
 # --- batches ---------------------------------------------------------------------------------
@@ -181,7 +163,7 @@ def make_trainer(cfg: DictConfig, ctx: D.DistContext, dataset, policy: ViTacForm
     return Trainer(
         loop_config(cfg, best_metric(cfg)),
         model=policy, loss=loss, optimizer=optimizer, scheduler=scheduler, make_batches=loader.batches,
-        ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size, identity=identity(policy, dataset),
+        ctx=ctx, run_dir=run_dir, logger=logger, batch_size=cfg.batch_size, identity=baseline_identity(policy, dataset),
         ema=ema, generators={"loss": loss.generator},
         evaluate=make_evaluate(loss, heldout_batches(windows, cfg.batch_size, cfg.eval_batches, tasks), cfg.seed,
                                ctx.device),
@@ -219,5 +201,5 @@ def finish(trainer: Trainer, policy: ViTacFormerPolicy, run_dir) -> None:
           f"lowest {trainer.cfg.best_metric} = {trainer.best_value():.4g})")
 
 
-VITACFORMER = PolicyFamily(check_config=check_config, make_policy=make_policy, identity=identity,
-                           make_trainer=make_trainer, finish=finish, run_name=run_name)
+VITACFORMER = PolicyFamily(check_config=check_config, make_policy=make_policy, identity=baseline_identity,
+                           make_trainer=make_trainer, finish=finish, run_name=baseline_run_name)
