@@ -202,7 +202,7 @@ def test_a_fixed_latency_past_the_latents_margin_is_refused(run):
     ("++rdp.tokenizer_steps=4", r"rdp.tokenizer_steps: expected an integer in \[1, steps=4\)"),
     ("++rdp.kl_weight=-1", r"rdp.kl_weight: expected a finite number >= 0"),
     ("++rdp.slow_every=17", r"rdp.slow_every: expected <= the horizon 16"),
-    ("model.ctx_dim=8", r"model.ctx_dim: not an RDP field of the model group"),
+    ("model.ctx_dim=8", r"model.ctx_dim: not a field of policy=rdp"),
     ("variant=pi0", r"variant: policy=rdp has no variants"),
 ])
 def test_bad_config_fails_in_one_line_before_anything_is_written(data_dir, tmp_path, override, message):

@@ -161,7 +161,7 @@ def _one_line(excinfo) -> str:
 
 @pytest.mark.parametrize("override, match", [
     ("policy=rdp_typo", "policy: expected one of retouch, vitacformer, rdp"),
-    ("model.ctx_dim=96", "model.ctx_dim: not a ViTacFormer field"),
+    ("model.ctx_dim=96", "model.ctx_dim: not a field of policy=vitacformer"),
     ("variant=pi0", "variant: policy=vitacformer has no variants"),
     ("state_noise=0.5", "state_noise: a ReTouch option"),
     ("data.key_names=torchrl", "data.key_names: policy=vitacformer reads its windows in our names"),

@@ -223,6 +223,16 @@ class PolicyConfig:
                 if not (k == "tasks" and not v)}
 
 
+def baseline_from_stored(cls: type, values: Mapping[str, Any], label: str) -> Any:
+    """A baseline's config dataclass ``cls`` rebuilt from its stored dict (``to_dict`` plus the
+    ``family`` entry); a field ``cls`` does not have is refused, naming ``label``."""
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - fields - {"family"})
+    if unknown:
+        raise ValueError(f"{label}: unknown fields {unknown}")
+    return cls(**{k: v for k, v in values.items() if k in fields})
+
+
 # The size presets, the one source of Hydra's ``model`` group (registered by ``retouch_rl.configs``).
 PRESETS: dict[str, PolicyConfig] = {
     "tiny": PolicyConfig(

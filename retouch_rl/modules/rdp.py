@@ -45,7 +45,7 @@ from torch import nn
 
 from retouch_rl.baseline_signals import RDPKeys
 from retouch_rl.layout import TactileLayout, builtin_layout
-from retouch_rl.modules.configuration import VISION, PolicyConfig
+from retouch_rl.modules.configuration import VISION, PolicyConfig, baseline_from_stored
 from retouch_rl.modules.rdp_diffusion import SAMPLERS, LatentDiffusionPolicy
 from retouch_rl.modules.rdp_tokenizer import AsymmetricTokenizer
 from retouch_rl.modules.tactile_pca import PCA_DIM, TactilePCA
@@ -163,11 +163,7 @@ class RDPConfig:
     @classmethod
     def from_stored(cls, values: Mapping[str, Any]) -> RDPConfig:
         """Rebuild the config saved with a checkpoint or export (``to_dict``, plus its ``family``)."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - fields - {"family"})
-        if unknown:
-            raise ValueError(f"rdp config: unknown fields {unknown}")
-        return cls(**{k: v for k, v in values.items() if k in fields})
+        return baseline_from_stored(cls, values, "rdp config")
 
 
 RDP_PRESETS: dict[str, RDPConfig] = {

@@ -39,7 +39,7 @@ from torch import nn
 
 from retouch_rl.baseline_signals import HISTORY_FRAMES, ViTacKeys, touch_dim
 from retouch_rl.layout import TactileLayout, builtin_layout
-from retouch_rl.modules.configuration import VISION, PolicyConfig
+from retouch_rl.modules.configuration import VISION, PolicyConfig, baseline_from_stored
 from retouch_rl.modules.image_tokenizers import image_tokenizer
 from retouch_rl.schema import HORIZON, STATE_DIM, STD_FLOOR, VIEWS, Keys, check_tensor
 
@@ -124,11 +124,7 @@ class ViTacFormerConfig:
     @classmethod
     def from_stored(cls, values: Mapping[str, Any]) -> ViTacFormerConfig:
         """Rebuild the config saved with a checkpoint or export (``to_dict``, plus its ``family``)."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - fields - {"family"})
-        if unknown:
-            raise ValueError(f"vitacformer config: unknown fields {unknown}")
-        return cls(**{k: v for k, v in values.items() if k in fields})
+        return baseline_from_stored(cls, values, "vitacformer config")
 
 
 VITAC_PRESETS: dict[str, ViTacFormerConfig] = {

@@ -61,6 +61,38 @@ def check_run_config(cfg: DictConfig) -> None:
 
 
 # --- what the baselines' families share --------------------------------------------------------
+# The ``model`` group's fields the baselines share with ReTouch (their image tokenizer's).
+SHARED_MODEL_FIELDS = ("views", "image_size", "vision", "patch_size", "keypoints", "conv_channels")
+
+
+def baseline_model_overrides(cfg: DictConfig, family: str, presets, dataset: Any = None,
+                             also: str = "") -> tuple[str, dict[str, Any]]:
+    """``(preset name, overrides)`` of a baseline ``family`` from ReTouch's ``model`` group: the
+    preset of ``model=<name>`` (one of ``presets``), the shared vision fields given on it (those
+    that differ from ReTouch's preset), and with ``dataset`` its task list. Any other ``model.*``
+    field is refused in one line (``also``: what else the family reads, for the message)."""
+    from omegaconf import OmegaConf
+
+    from retouch_rl.envs.task import TASKS
+    from retouch_rl.modules.configuration import PRESETS
+
+    model = OmegaConf.to_container(cfg.model, resolve=True)
+    name = model.get("name")
+    if name not in presets:
+        raise ValueError(f"model: policy={family} has the presets {sorted(presets)}, got {name!r}")
+    preset = PRESETS[name].to_dict() if name in PRESETS else {}
+    given = {k: v for k, v in model.items() if k != "name" and preset.get(k, object()) != v}
+    foreign = sorted(set(given) - set(SHARED_MODEL_FIELDS))
+    if foreign:
+        raise ValueError(f"model.{foreign[0]}: not a field of policy={family}; it reads model=<preset>, "
+                         f"model.{{{','.join(SHARED_MODEL_FIELDS)}}}{also}, got overrides {foreign}")
+    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}
+    if dataset is not None:
+        tasks = tuple(dataset.meta.tasks)
+        overrides.update(num_tasks=len(tasks), tasks=() if tasks == TASKS else tasks)
+    return name, overrides
+
+
 def check_baseline_config(cfg: DictConfig, family: str, reads: str) -> None:
     """A baseline ``family``'s run refuses ReTouch-only settings it would ignore (``reads``: what it
     reads instead of ReTouch's tactile windows, for the message), then the shared fields."""

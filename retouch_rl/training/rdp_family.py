@@ -45,7 +45,6 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from retouch_rl.data.rdp_windows import RDPWindows, tactile_frames
-from retouch_rl.modules.configuration import PRESETS
 from retouch_rl.modules.rdp import RDP_PRESETS, RDPConfig, RDPPolicy
 from retouch_rl.modules.tactile_pca import fit_tactile_pca
 from retouch_rl.objectives.rdp_loss import KL_WEIGHT, RDPLoss, latent_stats
@@ -54,8 +53,10 @@ from retouch_rl.training.checkpoint import plain
 from retouch_rl.training.data import train_loader
 from retouch_rl.training.ema import EMA
 from retouch_rl.training.family import (
+    SHARED_MODEL_FIELDS,
     PolicyFamily,
     baseline_identity,
+    baseline_model_overrides,
     baseline_run_name,
     check_baseline_config,
     loop_config,
@@ -64,7 +65,7 @@ from retouch_rl.training.plots import plot_loss_curves
 from retouch_rl.training.schedule import WarmupCosine, make_scheduler
 from retouch_rl.training.snapshots import keep_snapshot
 from retouch_rl.training.trainer import Trainer
-from retouch_rl.training.vitacformer_family import SHARED_MODEL_FIELDS, HistoryLoader, heldout_batches
+from retouch_rl.training.vitacformer_family import HistoryLoader, heldout_batches
 
 # ``rdp.<field>``: the run's own fields with their defaults; every other RDPConfig field but the
 # ones the model group or the dataset sets may be given there too.
@@ -90,23 +91,8 @@ def rdp_node(cfg: DictConfig) -> dict:
 def rdp_config(cfg: DictConfig, dataset=None) -> RDPConfig:
     """``cfg.model``'s preset with the shared vision fields given on it and ``rdp.<field>``
     overrides; with ``dataset``, its tasks."""
-    model = OmegaConf.to_container(cfg.model, resolve=True)
-    name = model.get("name")
-    if name not in RDP_PRESETS:
-        raise ValueError(f"model: policy=rdp has the presets {sorted(RDP_PRESETS)}, got {name!r}")
-    preset = PRESETS[name].to_dict() if name in PRESETS else {}
-    given = {k: v for k, v in model.items() if k != "name" and preset.get(k, object()) != v}
-    foreign = sorted(set(given) - set(SHARED_MODEL_FIELDS))
-    if foreign:
-        raise ValueError(f"model.{foreign[0]}: not an RDP field of the model group; policy=rdp reads model=<preset>, "
-                         f"model.{{{','.join(SHARED_MODEL_FIELDS)}}} and rdp.<field>, got overrides {foreign}")
-    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}
+    name, overrides = baseline_model_overrides(cfg, "rdp", RDP_PRESETS, dataset, also=" and rdp.<field>")
     overrides.update({k: tuple(v) if isinstance(v, list) else v for k, v in rdp_node(cfg).items() if k in MODEL_FIELDS})
-    if dataset is not None:
-        from retouch_rl.envs.task import TASKS
-
-        tasks = tuple(dataset.meta.tasks)
-        overrides.update(num_tasks=len(tasks), tasks=() if tasks == TASKS else tasks)
     try:
         return RDPConfig.preset(name, **overrides)
     except TypeError as e:  # a wrongly typed value reaches a comparison in validate()

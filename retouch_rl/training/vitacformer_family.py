@@ -20,12 +20,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from retouch_rl.data.augment import augment_images
 from retouch_rl.data.history_windows import HistoryWindows, touch_stats
 from retouch_rl.data.window_sampler import WindowIndex, WindowLoader, WindowSampler
-from retouch_rl.modules.configuration import PRESETS
 from retouch_rl.modules.vitacformer import VITAC_PRESETS, ViTacFormerConfig, ViTacFormerPolicy
 from retouch_rl.objectives.vitacformer_loss import ViTacFormerLoss
 from retouch_rl.schema import Keys
@@ -36,6 +35,7 @@ from retouch_rl.training.ema import EMA
 from retouch_rl.training.family import (
     PolicyFamily,
     baseline_identity,
+    baseline_model_overrides,
     baseline_run_name,
     check_baseline_config,
     loop_config,
@@ -45,30 +45,13 @@ from retouch_rl.training.plots import plot_loss_curves
 from retouch_rl.training.snapshots import keep_snapshot
 from retouch_rl.training.trainer import Trainer
 
-# The ``model`` group's fields ViTacFormer shares with ReTouch (its image tokenizer's).
-SHARED_MODEL_FIELDS = ("views", "image_size", "vision", "patch_size", "keypoints", "conv_channels")
 BEST_METRIC = "eval/loss"
 
 
 # --- config and policy -----------------------------------------------------------------------
 def vitac_config(cfg: DictConfig, dataset=None) -> ViTacFormerConfig:
     """``cfg.model``'s preset with the shared vision fields given on it; with ``dataset``, its tasks."""
-    model = OmegaConf.to_container(cfg.model, resolve=True)
-    name = model.get("name")
-    if name not in VITAC_PRESETS:
-        raise ValueError(f"model: policy=vitacformer has the presets {sorted(VITAC_PRESETS)}, got {name!r}")
-    preset = PRESETS[name].to_dict() if name in PRESETS else {}
-    given = {k: v for k, v in model.items() if k != "name" and preset.get(k, object()) != v}
-    foreign = sorted(set(given) - set(SHARED_MODEL_FIELDS))
-    if foreign:
-        raise ValueError(f"model.{foreign[0]}: not a ViTacFormer field; policy=vitacformer reads model=<preset> and "
-                         f"model.{{{','.join(SHARED_MODEL_FIELDS)}}}, got overrides {foreign}")
-    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in given.items()}
-    if dataset is not None:
-        from retouch_rl.envs.task import TASKS
-
-        tasks = tuple(dataset.meta.tasks)
-        overrides.update(num_tasks=len(tasks), tasks=() if tasks == TASKS else tasks)
+    name, overrides = baseline_model_overrides(cfg, "vitacformer", VITAC_PRESETS, dataset)
     return ViTacFormerConfig.preset(name, **overrides)
 
 
