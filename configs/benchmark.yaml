@@ -17,5 +17,6 @@ ray:                  # launcher=ray: where the cells run
 eval:                 # how each evaluation cell runs its rollouts
   collector: single   # single (env.rollout in the cell) | multi_sync | multi_async | distributed | ray: TorchRL's collector over `workers` envs (seeded per worker, so other scores than single's)
   workers: auto       # envs of that collector (auto: 1 for single, 2 for the others)
+report_only: false    # true: only write the tables of the cells finished so far (a run under way, or cut short); run nothing
 work_dir: null        # demos, checkpoints and per-cell outputs; null: runs/benchmark/<suite>
 results_dir: null     # the tables, plots and provenance; null: results/<suite>

@@ -174,6 +174,23 @@ def test_a_changed_suite_on_the_same_work_dir_is_refused_in_one_line(smoke):
     assert "finished with another config (changed: " in run.stderr
 
 
+def test_report_only_tabulates_the_finished_cells_and_runs_none(smoke, tmp_path):
+    import shutil
+
+    root, _ = smoke
+    shutil.copytree(root / "work", tmp_path / "work")
+    victim = tmp_path / "work" / "cells" / "eval" / "full" / "seed1" / "standard" / "ButtonPress" / "cell.json"
+    victim.unlink()  # a run cut short before this cell finished
+    run = benchmark(tmp_path, "report_only=true")
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "cell(s) to run" not in run.stdout and not victim.exists()
+    tables = (tmp_path / "results" / "tables.md").read_text()
+    assert "Partial: " in tables and "eval/full/seed1/standard/ButtonPress" in tables
+    (tmp_path / "empty").mkdir()
+    empty = benchmark(tmp_path / "empty", "report_only=true")
+    assert empty.returncode == 2 and "report_only: no evaluation of full has finished" in empty.stderr
+
+
 @pytest.mark.parametrize("override, message", [
     ("methods=[full,vitac]", "methods: unknown method"),
     ("launcher=slurm", "launcher: expected one of local, ray"),

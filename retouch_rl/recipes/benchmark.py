@@ -393,7 +393,7 @@ def write_results(cfg: DictConfig, s: dict, plan: Plan, work: Path, results_dir:
 
 
 def launch(cfg: DictConfig, cells: list[Cell], work: Path) -> None:
-    if not cells:
+    if not cells or cfg.get("report_only"):
         return
     print(f"benchmark: {len(cells)} cell(s) to run: " + ", ".join(c.name for c in cells[:6])
           + (" ..." if len(cells) > 6 else ""), flush=True)
@@ -416,6 +416,12 @@ def main(cfg: DictConfig) -> Path:
     plan = plan_cells(s, work, seeds_of)
     launch(cfg, plan.todo(work), work)  # the seed intervals of full and the strongest baseline
     note = f"Strongest baseline (first seed, standard): {strongest or 'none run'}; seeds {seeds_of}."
+    todo = plan.todo(work)
+    if todo:  # report_only=true, on a run still under way
+        if REFERENCE not in first:
+            raise ValueError(f"report_only: no evaluation of {REFERENCE} has finished in {work} yet; nothing to tabulate")
+        note += (f" Partial: {len(plan.cells) - len(todo)} of {len(plan.cells)} cells finished; the rest "
+                 f"({', '.join(c.name for c in todo[:4])}{' ...' if len(todo) > 4 else ''}) are still to run.")
     tables = write_results(cfg, s, plan, work, results_dir, note)
     for t in tables:
         print(f"\n{report.TITLES.get(t.name, t.name)}\n{t.markdown()}")
