@@ -102,6 +102,19 @@ def load_deployable(cls, path: str | Path, layout: TactileLayout | None = None):
     return policy.eval()
 
 
+def load_baseline_export(cls, from_stored, path: str | Path, layout: TactileLayout | None, label: str):
+    """A baseline policy ``cls`` (with ``FAMILY``) from its export, its config rebuilt by
+    ``from_stored`` and its weights checked; ``label`` names the family in a config error."""
+    config, layout, tensors = read_export(path, cls.FAMILY, layout)
+    try:
+        cfg = from_stored(config)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{Path(path) / 'config.json'}: not {label} export's config ({e})") from e
+    policy = cls(cfg, layout)
+    load_state_checked(policy, tensors, Path(path) / "model.safetensors")
+    return policy
+
+
 def _read_export_meta(path: Path) -> dict:
     """An export's ``config.json`` as a dict; a missing or malformed file is named."""
     if not path.is_file():

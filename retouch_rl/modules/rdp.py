@@ -298,16 +298,9 @@ class RDPPolicy(TensorDictModuleBase):
         sha256 ``config.json`` carries, and an export whose PCA or LDP was never fitted is refused."""
         from pathlib import Path
 
-        from retouch_rl.integrity import load_state_checked
-        from retouch_rl.modules.policy_export import read_export
+        from retouch_rl.modules.policy_export import load_baseline_export
 
-        config, layout, tensors = read_export(path, cls.FAMILY, layout)
-        try:
-            cfg = RDPConfig.from_stored(config)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{Path(path) / 'config.json'}: not an RDP export's config ({e})") from e
-        policy = cls(cfg, layout)
-        load_state_checked(policy, tensors, Path(path) / "model.safetensors")
+        policy = load_baseline_export(cls, RDPConfig.from_stored, path, layout, "an RDP")
         if not bool(policy.pca.fitted) or int(policy.stage) != cls.DIFFUSION_STAGE:
             raise ValueError(f"{Path(path) / 'model.safetensors'}: an RDP export before its stage 2 (tactile "
                              f"pca fitted: {bool(policy.pca.fitted)}, stage {int(policy.stage)}); export after the "

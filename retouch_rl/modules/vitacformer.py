@@ -396,19 +396,9 @@ class ViTacFormerPolicy(TensorDictModuleBase):
     def load_deployable(cls, path, layout: TactileLayout | None = None) -> ViTacFormerPolicy:
         """The policy ``export_deployable`` wrote, in eval mode; both files are checked against the
         sha256 ``config.json`` carries, and every failure names the file."""
-        from pathlib import Path
+        from retouch_rl.modules.policy_export import load_baseline_export
 
-        from retouch_rl.integrity import load_state_checked
-        from retouch_rl.modules.policy_export import read_export
-
-        config, layout, tensors = read_export(path, cls.FAMILY, layout)
-        try:
-            cfg = ViTacFormerConfig.from_stored(config)
-        except (TypeError, ValueError) as e:
-            raise ValueError(f"{Path(path) / 'config.json'}: not a ViTacFormer export's config ({e})") from e
-        policy = cls(cfg, layout)
-        load_state_checked(policy, tensors, Path(path) / "model.safetensors")
-        return policy.eval()
+        return load_baseline_export(cls, ViTacFormerConfig.from_stored, path, layout, "a ViTacFormer").eval()
 
     def forward(self, td: TensorDict) -> TensorDict:
         return self.full_pass(td)
