@@ -11,6 +11,7 @@ model: paper
 optim: paper
 tpe_steps: 20000
 train_steps: 80000
+policy_steps: null        # null, or {family: steps} in place of train_steps for a policy family
 batch_size: 8
 task_weights: null    # windows per task: null (proportional to their windows) | uniform | {task: weight}
 freeze_tpe_steps: 5000

@@ -12,6 +12,7 @@ model: tiny           # policy size preset (tiny | small | paper)
 optim: tiny           # configs/optim/<name>.yaml
 tpe_steps: 4
 train_steps: 6
+policy_steps: null         # null, or {family: steps} in place of train_steps for a policy family (e.g. {rdp: 6000})
 batch_size: 2
 task_weights: null    # windows per task: null (proportional to their windows) | uniform | {task: weight}
 freeze_tpe_steps: 0

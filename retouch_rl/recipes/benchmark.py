@@ -31,7 +31,7 @@ from retouch_rl.benchmark.launcher import LAUNCHERS, run_local, run_ray
 from retouch_rl.benchmark.methods import EXECUTION_ROWS, METHODS, REFERENCE, Method, baselines, resolve_methods
 
 SUITE_KEYS = ("name", "tasks", "settings", "setting_params", "episodes", "image_size", "patch_size", "model", "optim",
-              "collect_workers", "tpe_steps", "train_steps", "batch_size", "task_weights", "freeze_tpe_steps", "ema", "augment", "seeds", "ci_seeds",
+              "collect_workers", "tpe_steps", "train_steps", "policy_steps", "batch_size", "task_weights", "freeze_tpe_steps", "ema", "augment", "seeds", "ci_seeds",
               "rollouts", "max_steps", "eval_seed", "latency", "probes", "probe_settings", "probe_tasks", "execution_settings", "execution_tasks",
               "num_threads")
 
@@ -70,6 +70,7 @@ def check_config(cfg: DictConfig) -> dict:
         if not isinstance(s[key], bool):
             raise ValueError(f"suite.{key}: expected true or false, got {s[key]!r}")
     _check_max_steps(s)
+    _check_policy_steps(s)
     check_int(cfg, "workers", 1)
     check_int(cfg, "ray.num_cpus", 1)
     check_choice(cfg, "launcher", LAUNCHERS)
@@ -114,6 +115,20 @@ def _check_max_steps(s: dict) -> None:
         raise ValueError(f"suite.max_steps: expected null, an integer >= 1 or {{task: integer >= 1}} over the suite's "
                          f"tasks {s['tasks']}, got {bad}")
     s["max_steps"] = {t: caps.get(t) for t in s["tasks"]}
+
+
+def _check_policy_steps(s: dict) -> None:
+    """``policy_steps``: null, or training steps per policy family in place of ``train_steps``
+    ({rdp: 6000}): a family whose step is cheaper gets its own budget, named in the table's config."""
+    from retouch_rl.recipes.train import FAMILIES
+
+    steps = s["policy_steps"] or {}
+    bad = {k: v for k, v in steps.items() if k not in FAMILIES or type(v) is not int or v < 1} \
+        if isinstance(steps, dict) else steps
+    if bad:
+        raise ValueError(f"suite.policy_steps: expected null or {{family: integer >= 1}} over the families "
+                         f"{list(FAMILIES)}, got {bad or steps!r}")
+    s["policy_steps"] = dict(steps)
 
 
 def _check_probes(s: dict) -> None:
@@ -188,7 +203,7 @@ def plan_cells(s: dict, work: Path, seeds_of: dict[str, list[int]]) -> Plan:
                 if train not in plan.cells:
                     plan.add(Cell(train, "train", {
                         "variant": m.variant, **({} if m.policy == "retouch" else {"policy": m.policy}),
-                        "tasks": [task] if task else None, "steps": s["train_steps"],
+                        "tasks": [task] if task else None, "steps": s["policy_steps"].get(m.policy, s["train_steps"]),
                         "batch_size": s["batch_size"], "task_weights": s["task_weights"], "optim": s["optim"], "ema": s["ema"], "augment": s["augment"],
                         "freeze_tpe_steps": s["freeze_tpe_steps"] if uses_tpe(m) else 0,
                         "tpe_init": uses_tpe(m), "overrides": model_overrides(s, seed)},
@@ -207,10 +222,16 @@ def plan_cells(s: dict, work: Path, seeds_of: dict[str, list[int]]) -> Plan:
 def eval_settings(s: dict, m: Method) -> dict[str, list[str]]:
     """Where a method is evaluated: the main table's methods on every setting (the challenging
     table is theirs), the ablations on the standard setting (as the paper's table), the execution
-    baselines on the suite's ``execution`` cells."""
+    baselines on the suite's ``execution`` cells; ``nonblocking`` and ``no_intra_chunk``, rows of the
+    execution table too, on both."""
     if m.table == "execution":
         return s["execution"]
-    return s["settings"] if m.table == "main" else {"standard": s["settings"]["standard"]}
+    if m.table == "main":
+        return s["settings"]
+    where = {"standard": list(s["settings"]["standard"])}
+    for setting, tasks in (s["execution"].items() if m.name in EXECUTION_ROWS else ()):
+        where[setting] = list(dict.fromkeys([*where.get(setting, []), *tasks]))
+    return where
 
 
 def eval_cell(s: dict, m: Method, seed: int, train: str, setting: str, task: str, probe: str | None = None) -> Cell:
