@@ -98,6 +98,24 @@ def test_local_launcher_runs_what_it_can_reports_the_failures_and_resumes(tmp_pa
     assert fixed.todo(tmp_path) == [] and (tmp_path / "cells" / "a" / "cell.json").read_text() == before
 
 
+def test_the_plan_gives_a_family_its_own_steps_and_the_execution_rows_their_settings(tmp_path):
+    from retouch_rl.recipes import benchmark as B
+    from retouch_rl.recipes.quickstart import compose
+
+    s = B.check_config(compose("benchmark", ["suite=smoke", "suite.policy_steps={rdp:8}",
+                                             "suite.execution_settings=[standard,height]",
+                                             "suite.execution_tasks=[SpongeWipe]"]))
+    plan = B.plan_cells(s, tmp_path, {m: s["seeds"] for m in s["methods"]})
+    steps = {n: c.spec["steps"] for n, c in plan.cells.items() if c.stage == "train"}
+    assert steps["train/rdp/SpongeWipe/seed0"] == 8 and steps["train/vitacformer/SpongeWipe/seed0"] == 6
+    assert {v for n, v in steps.items() if "/rdp/" not in n} == {s["train_steps"]}
+    # The execution table's rows are all evaluated where it is (height: SpongeWipe's), the other ablations are not.
+    for method in ("full", "nonblocking", "no_intra_chunk", "rtc"):
+        assert f"eval/{method}/seed0/height/SpongeWipe" in plan.cells
+    assert "eval/fixed_latents/seed0/height/SpongeWipe" not in plan.cells
+    assert "eval/rtc/seed0/standard/ButtonPress" not in plan.cells  # not among the execution_tasks
+
+
 # ---- the recipe, end to end at smoke size -----------------------------------------------------------
 def benchmark(tmp_path: Path, *overrides: str) -> subprocess.CompletedProcess:
     return subprocess.run([*CLI, "benchmark", "suite=smoke", f"work_dir={tmp_path / 'work'}",
@@ -201,6 +219,8 @@ def test_report_only_tabulates_the_finished_cells_and_runs_none(smoke, tmp_path)
     ("~suite.rollouts", "suite: missing key(s) ['rollouts']"),
     ("suite.execution_settings=[pull]", "suite.execution_settings: ['pull'] not among the evaluated settings"),
     ("suite.execution_tasks=[BottleGrasp]", "suite.execution_tasks: ['BottleGrasp'] not among the suite's tasks"),
+    ("suite.policy_steps={rdp:0}", "suite.policy_steps: expected null or {family: integer >= 1}"),
+    ("suite.policy_steps={ppo:10}", "suite.policy_steps: expected null or {family: integer >= 1}"),
 ])
 def test_bad_benchmark_config_fails_in_one_line_before_anything_is_written(tmp_path, override, message):
     run = benchmark(tmp_path, override)
