@@ -2,13 +2,9 @@ suite:
   name: quick
   tasks:
   - ButtonPress
-  - SpongeWipe
   settings:
   - standard
-  - height
-  - position
-  - lighting
-  - pull
+  - sensor_drift
   setting_params:
     ButtonPress:
       x: 0.56
@@ -21,7 +17,9 @@ suite:
   model: small
   optim: quickstart
   tpe_steps: 150
-  train_steps: 1800
+  train_steps: 1400
+  policy_steps:
+    rdp: 6000
   batch_size: 8
   task_weights: uniform
   freeze_tpe_steps: 50
@@ -36,7 +34,6 @@ suite:
   rollouts: 20
   max_steps:
     ButtonPress: 300
-    SpongeWipe: 500
   eval_seed: 0
   latency: paper
   probes:
@@ -50,22 +47,11 @@ suite:
   - ButtonPress
   execution_settings:
   - standard
+  - sensor_drift
   execution_tasks:
   - ButtonPress
   num_threads: 2
-methods:
-- full
-- pi0
-- pi0_tactile
-- tactile_vla
-- no_intra_chunk
-- fixed_latents
-- no_future_tactile
-- nonblocking
-- no_tpe
-- temporal_ensemble
-- rtc
-- async_blend
+methods: all
 tasks: null
 seeds: null
 launcher: local
@@ -77,6 +63,6 @@ ray:
 eval:
   collector: single
   workers: auto
-report_only: true
-work_dir: /work/quick/runs/benchmark/quick
+report_only: false
+work_dir: null
 results_dir: null
