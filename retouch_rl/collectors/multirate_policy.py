@@ -43,6 +43,7 @@ from torchrl.envs import TensorDictPrimer
 from retouch_rl.collectors import schedules as S
 from retouch_rl.collectors.latency import LatencyConfig, LatencyModel
 from retouch_rl.modules.policy_compile import InferenceOptions
+from retouch_rl.modules.seeded_noise import SeededNoise
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
 
 CONTROL_DT = 0.02  # the env's default control period (50 Hz); pass the env's own value
@@ -104,7 +105,7 @@ def _rows(mask: torch.Tensor) -> torch.Tensor | None:
     return None if bool(mask.all()) else mask.nonzero().squeeze(-1)
 
 
-class MultiRatePolicy(TensorDictModuleBase):
+class MultiRatePolicy(SeededNoise, TensorDictModuleBase):
     """Run a ReTouch-style policy at chunk rate with intra-chunk refinement, in sim time.
 
     ``inference`` (a ``policy_compile.InferenceOptions`` or a dict of its fields ``precision``,
@@ -151,7 +152,6 @@ class MultiRatePolicy(TensorDictModuleBase):
         # validate=False: the wrapped policy skips its input checks (ReTouchPolicy's fast path), for
         # envs whose specs already guarantee the inputs; the results are the same bits.
         self._call = {} if validate else {"validate": False}
-        self._gen: torch.Generator | None = None
         self._state_spec = self._build_state_spec()
         self.in_keys = [Keys.PROPRIO, Keys.TACTILE_WINDOW, *self.observation_keys, *self._state_keys()]
         self.out_keys = [Keys.ACTION, *self._state_keys()]
@@ -214,19 +214,8 @@ class MultiRatePolicy(TensorDictModuleBase):
 
     # --- noise ---------------------------------------------------------------------------
     def _noise(self, n: int) -> torch.Tensor:
-        """(n, 16, 18) flow-matching noise from the wrapper's own seeded generator."""
-        if self._gen is None:  # created lazily so the module pickles into collector workers
-            self._gen = torch.Generator().manual_seed(self.seed)
-        return torch.randn((n, HORIZON, STATE_DIM), generator=self._gen)
-
-    def __getstate__(self) -> dict:
-        # A torch.Generator does not pickle; a copy sent to a collector worker restarts from the seed.
-        return {**self.__dict__, "_gen": None}
-
-    def reset_rng(self, seed: int | None = None) -> None:
-        """Restart the noise stream (e.g. between evaluation runs)."""
-        self.seed = self.seed if seed is None else int(seed)
-        self._gen = None
+        """(n, 16, 18) flow-matching noise from the wrapper's own seeded stream (``SeededNoise``)."""
+        return torch.randn((n, HORIZON, STATE_DIM), generator=self.generator)
 
     # --- one step ------------------------------------------------------------------------
     @torch.no_grad()

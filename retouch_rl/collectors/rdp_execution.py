@@ -45,6 +45,7 @@ from retouch_rl.baseline_signals import RDPKeys
 from retouch_rl.collectors.latency import LatencyConfig, LatencyModel
 from retouch_rl.collectors.multirate_policy import CONTROL_DT, LAST_ACTION, StatePrimer, _CarriedState, _rows, _scatter
 from retouch_rl.modules.rdp import RDPPolicy
+from retouch_rl.modules.seeded_noise import SeededNoise
 from retouch_rl.schema import HORIZON, STATE_DIM, Keys
 
 PENDING_LATENT = (Keys.POLICY, "rdp_pending_latent")  # (S, C): the latent of the call in flight
@@ -55,7 +56,7 @@ PENDING = (Keys.POLICY, "rdp_pending")  # () bool: a latent is in flight
 ACTIVE = (Keys.POLICY, "rdp_active")  # () bool: a latent is held (one has landed this episode)
 
 
-class RDPExecution(TensorDictModuleBase):
+class RDPExecution(SeededNoise, TensorDictModuleBase):
     """An ``RDPPolicy`` per control step, its slow level every ``slow_every`` steps under ``latency``."""
 
     def __init__(self, policy: RDPPolicy, *, latency: LatencyConfig | None = None, control_dt: float = CONTROL_DT,
@@ -71,7 +72,7 @@ class RDPExecution(TensorDictModuleBase):
             raise ValueError(f"latency.full_ms: {self.latency.cfg.full_ms} ms is {fixed} control "
                              f"steps at {control_dt} s, but a latent decodes {HORIZON} actions and is refreshed every "
                              f"{self.cfg.slow_every} (rdp.slow_every), so at most {self.margin} steps fit")
-        self.seed, self._gen = int(seed), None
+        self.seed = int(seed)  # the slow level's sampling noise (SeededNoise)
         self.calls = 0  # envs the slow level has been called for
         self.late_calls = 0  # measured calls that took longer than the margin and landed at its end
         self._state_spec = self._build_state_spec()
@@ -105,20 +106,6 @@ class RDPExecution(TensorDictModuleBase):
         """What an env appends to run this policy: the state primer (RDP reads the env's own keys)."""
         return [self.make_tensordict_primer()]
 
-    # --- noise ---------------------------------------------------------------------------
-    def _generator(self) -> torch.Generator:
-        if self._gen is None:  # created lazily so the module pickles into collector workers
-            self._gen = torch.Generator().manual_seed(self.seed)
-        return self._gen
-
-    def __getstate__(self) -> dict:
-        return {**self.__dict__, "_gen": None}  # a torch.Generator does not pickle; a copy restarts from the seed
-
-    def reset_rng(self, seed: int | None = None) -> None:
-        """Restart the slow level's sampling noise (e.g. between evaluation rollouts)."""
-        self.seed = self.seed if seed is None else int(seed)
-        self._gen = None
-
     # --- one step ------------------------------------------------------------------------
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -146,7 +133,7 @@ class RDPExecution(TensorDictModuleBase):
         idx = _rows(due)
         sub = obs if idx is None else obs[idx]
         start = time.perf_counter()
-        latent = self.policy.slow_step(sub.clone(False), self._generator()).get(RDPKeys.LATENT)
+        latent = self.policy.slow_step(sub.clone(False), self.generator).get(RDPKeys.LATENT)
         lag = self.latency.steps(True, time.perf_counter() - start)
         if lag > self.margin:  # measured latency only (a fixed one is checked when built)
             self.late_calls += int(due.sum())

@@ -48,6 +48,7 @@ from retouch_rl.layout import TactileLayout, builtin_layout
 from retouch_rl.modules.configuration import VISION, PolicyConfig, baseline_from_stored
 from retouch_rl.modules.rdp_diffusion import SAMPLERS, LatentDiffusionPolicy
 from retouch_rl.modules.rdp_tokenizer import AsymmetricTokenizer
+from retouch_rl.modules.seeded_noise import SeededNoise
 from retouch_rl.modules.tactile_pca import PCA_DIM, TactilePCA
 from retouch_rl.modules.vitacformer import sample_style
 from retouch_rl.schema import HORIZON, STATE_DIM, STD_FLOOR, VIEWS, Keys, check_tensor
@@ -179,7 +180,7 @@ RDP_PRESETS: dict[str, RDPConfig] = {
 
 
 # --- policy ---------------------------------------------------------------------------------
-class RDPPolicy(TensorDictModuleBase):
+class RDPPolicy(SeededNoise, TensorDictModuleBase):
     """RDP as a TensorDict module; ``forward`` is one control step.
 
     Reads ``(Keys.IMAGES, view)`` ``(B, H, W, 3)`` uint8, ``Keys.TASK_ID`` ``(B,)``, ``Keys.PROPRIO``
@@ -223,20 +224,7 @@ class RDPPolicy(TensorDictModuleBase):
             self.register_buffer(f"{name}_mean", torch.zeros(STATE_DIM))
             self.register_buffer(f"{name}_std", torch.ones(STATE_DIM))
         self.register_buffer("stage", torch.tensor(self.TOKENIZER_STAGE))
-        self.seed = int(seed)
-        self._generator: torch.Generator | None = None  # the slow level's own sampling noise (``generator``)
-
-    @property
-    def generator(self) -> torch.Generator:
-        """The slow level's sampling noise when a call passes none, seeded by ``seed`` on first use."""
-        if self._generator is None:
-            self._generator = torch.Generator().manual_seed(self.seed)
-        return self._generator
-
-    def __getstate__(self) -> dict:
-        # A torch.Generator does not cross into collector workers (its state breaks the shared-memory
-        # pickling of a spawned worker); a copy restarts its stream from ``seed``.
-        return {**self.__dict__, "_generator": None}
+        self.seed = int(seed)  # the slow level's sampling noise when a call passes none (SeededNoise)
 
     # --- normalization ----------------------------------------------------------------------
     def set_pca(self, pca: TactilePCA) -> None:
