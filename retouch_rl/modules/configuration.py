@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 from retouch_rl.schema import HORIZON, SEGMENT, VIEWS
 
@@ -223,14 +223,75 @@ class PolicyConfig:
                 if not (k == "tasks" and not v)}
 
 
-def baseline_from_stored(cls: type, values: Mapping[str, Any], label: str) -> Any:
-    """A baseline's config dataclass ``cls`` rebuilt from its stored dict (``to_dict`` plus the
-    ``family`` entry); a field ``cls`` does not have is refused, naming ``label``."""
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - fields - {"family"})
-    if unknown:
-        raise ValueError(f"{label}: unknown fields {unknown}")
-    return cls(**{k: v for k, v in values.items() if k in fields})
+@dataclass
+class BaselineConfig:
+    """What the baseline families' configs (ViTacFormer, RDP) share: the shared image tokenizer's
+    inputs, the task ids, the named size presets and the stored form. A subclass sets ``LABEL``
+    (its error-message prefix) and, after its presets are built, ``PRESETS``."""
+
+    LABEL: ClassVar[str] = "baseline"
+    PRESETS: ClassVar[Mapping[str, Any]] = {}
+
+    name: str = "small"
+    # Vision: the project's image tokenizer (modules/image_tokenizers.py), ``vision_config``'s ctx_dim wide.
+    views: tuple[str, ...] = VIEWS
+    image_size: int = 96
+    vision: str = "patch"
+    patch_size: int = 8
+    keypoints: int = 16
+    conv_channels: int = 64
+    num_tasks: int = 7
+    # The task of each task id, as the training data listed them; empty: the built-in seven.
+    tasks: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        self.views, self.tasks = tuple(self.views), tuple(self.tasks)
+        self.validate()
+
+    def validate(self) -> None:
+        if self.num_tasks < 1:
+            raise ValueError(f"{self.LABEL}.num_tasks: expected an integer >= 1, got {self.num_tasks}")
+        if self.vision not in VISION:
+            raise ValueError(f"{self.LABEL}.vision: expected one of {VISION}, got {self.vision!r}")
+        if self.tasks and len(self.tasks) != self.num_tasks:
+            raise ValueError(f"{self.LABEL}.tasks: expected num_tasks={self.num_tasks} names (or none), "
+                             f"got {list(self.tasks)}")
+
+    def image_config(self, ctx_dim: int) -> PolicyConfig:
+        """The ``PolicyConfig`` the shared image tokenizer reads: these vision fields, ``ctx_dim`` wide.
+        Building it runs the tokenizer's own checks (image_size a multiple of patch_size, ...)."""
+        return PolicyConfig.preset("tiny", views=self.views, image_size=self.image_size, vision=self.vision,
+                                   patch_size=self.patch_size, keypoints=self.keypoints,
+                                   conv_channels=self.conv_channels, ctx_dim=ctx_dim)
+
+    @property
+    def task_names(self) -> tuple[str, ...]:
+        """The task of each task id (``PolicyConfig.task_names``' rule)."""
+        if self.tasks:
+            return self.tasks
+        from retouch_rl.envs.task import TASKS
+
+        return tuple(TASKS)
+
+    @classmethod
+    def preset(cls, name: str, **overrides: Any) -> Any:
+        """The named size preset (``tiny``, ``small``, ``paper``) with optional field overrides."""
+        if name not in cls.PRESETS:
+            raise ValueError(f"{cls.LABEL} preset: expected one of {sorted(cls.PRESETS)}, got {name!r}")
+        return dataclasses.replace(cls.PRESETS[name], **overrides)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_stored(cls, values: Mapping[str, Any]) -> Any:
+        """Rebuild the config saved with a checkpoint or export (``to_dict``, plus its ``family``);
+        a field this config does not have is refused."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - fields - {"family"})
+        if unknown:
+            raise ValueError(f"{cls.LABEL} config: unknown fields {unknown}")
+        return cls(**{k: v for k, v in values.items() if k in fields})
 
 
 # The size presets, the one source of Hydra's ``model`` group (registered by ``retouch_rl.configs``).

@@ -33,10 +33,9 @@ own clocks in ``collectors/rdp_execution.py``. The train recipe's two stages are
 """
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict
@@ -45,13 +44,13 @@ from torch import nn
 
 from retouch_rl.baseline_signals import RDPKeys
 from retouch_rl.layout import TactileLayout, builtin_layout
-from retouch_rl.modules.configuration import VISION, PolicyConfig, baseline_from_stored
+from retouch_rl.modules.configuration import BaselineConfig, PolicyConfig
 from retouch_rl.modules.rdp_diffusion import SAMPLERS, LatentDiffusionPolicy
 from retouch_rl.modules.rdp_tokenizer import AsymmetricTokenizer
 from retouch_rl.modules.seeded_noise import SeededNoise
 from retouch_rl.modules.tactile_pca import PCA_DIM, TactilePCA
 from retouch_rl.modules.vitacformer import sample_style
-from retouch_rl.schema import HORIZON, STATE_DIM, STD_FLOOR, VIEWS, Keys, check_tensor
+from retouch_rl.schema import HORIZON, STATE_DIM, STD_FLOOR, Keys, check_tensor
 
 
 def key_name(key: str | tuple[str, ...]) -> str:
@@ -61,21 +60,13 @@ def key_name(key: str | tuple[str, ...]) -> str:
 
 # --- configuration --------------------------------------------------------------------------
 @dataclass
-class RDPConfig:
-    """Every hyper-parameter of RDP; defaults are the ``small`` preset."""
+class RDPConfig(BaselineConfig):
+    """Every hyper-parameter of RDP; defaults are the ``small`` preset (the shared vision and task
+    fields are ``BaselineConfig``'s)."""
 
-    name: str = "small"
-    # Vision: the project's image tokenizer (modules/image_tokenizers.py), ``image_dim`` wide, pooled per view.
-    views: tuple[str, ...] = VIEWS
-    image_size: int = 96
-    vision: str = "patch"
-    patch_size: int = 8
-    keypoints: int = 16
-    conv_channels: int = 64
-    image_dim: int = 64
-    num_tasks: int = 7
-    # The task of each task id, as the training data listed them; empty: the built-in seven.
-    tasks: tuple[str, ...] = ()
+    LABEL: ClassVar[str] = "rdp"
+
+    image_dim: int = 64  # the image tokenizer's width, pooled per view
     task_dim: int = 16
     tactile_dim: int = PCA_DIM  # PCA components per finger [App. B]
     # Asymmetric Tokenizer (RDP's sizes): stride-2 convs, posterior and post-quant widths, GRU decoder.
@@ -96,11 +87,12 @@ class RDPConfig:
     slow_every: int = 13  # control steps between latent refreshes [App. B]
 
     def __post_init__(self) -> None:
-        self.views, self.down_dims, self.tasks = tuple(self.views), tuple(self.down_dims), tuple(self.tasks)
-        self.validate()
+        self.down_dims = tuple(self.down_dims)
+        super().__post_init__()
 
     def validate(self) -> None:
-        for field in ("image_dim", "num_tasks", "task_dim", "tactile_dim", "at_channels", "at_layers",
+        super().validate()
+        for field in ("image_dim", "task_dim", "tactile_dim", "at_channels", "at_layers",
                       "latent_channels", "cond_channels", "gru_hidden", "gru_layers", "n_groups", "train_timesteps",
                       "inference_steps", "slow_every"):
             if getattr(self, field) < 1:
@@ -126,45 +118,15 @@ class RDPConfig:
         if self.slow_every > HORIZON:
             raise ValueError(f"rdp.slow_every: expected <= the horizon {HORIZON} (a latent decodes {HORIZON} steps), "
                              f"got {self.slow_every}")
-        if self.vision not in VISION:
-            raise ValueError(f"rdp.vision: expected one of {VISION}, got {self.vision!r}")
-        if self.tasks and len(self.tasks) != self.num_tasks:
-            raise ValueError(f"rdp.tasks: expected num_tasks={self.num_tasks} names (or none), got {list(self.tasks)}")
-        self.vision_config()  # the tokenizer's own checks (image_size a multiple of patch_size, ...)
+        self.vision_config()
 
     @property
     def latent_steps(self) -> int:
         return HORIZON // 2**self.at_layers
 
-    @property
-    def task_names(self) -> tuple[str, ...]:
-        """The task of each task id (``PolicyConfig.task_names``' rule)."""
-        if self.tasks:
-            return self.tasks
-        from retouch_rl.envs.task import TASKS
-
-        return tuple(TASKS)
-
     def vision_config(self) -> PolicyConfig:
-        """The ``PolicyConfig`` the shared image tokenizer reads (its vision fields, ``ctx_dim = image_dim``)."""
-        return PolicyConfig.preset("tiny", views=self.views, image_size=self.image_size, vision=self.vision,
-                                   patch_size=self.patch_size, keypoints=self.keypoints,
-                                   conv_channels=self.conv_channels, ctx_dim=self.image_dim)
-
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> RDPConfig:
-        """The named size preset (``tiny``, ``small``, ``paper``) with optional field overrides."""
-        if name not in RDP_PRESETS:
-            raise ValueError(f"rdp preset: expected one of {sorted(RDP_PRESETS)}, got {name!r}")
-        return dataclasses.replace(RDP_PRESETS[name], **overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_stored(cls, values: Mapping[str, Any]) -> RDPConfig:
-        """Rebuild the config saved with a checkpoint or export (``to_dict``, plus its ``family``)."""
-        return baseline_from_stored(cls, values, "rdp config")
+        """The shared image tokenizer's ``PolicyConfig``, ``image_dim`` wide."""
+        return self.image_config(self.image_dim)
 
 
 RDP_PRESETS: dict[str, RDPConfig] = {
@@ -177,6 +139,7 @@ RDP_PRESETS: dict[str, RDPConfig] = {
     "paper": RDPConfig(name="paper", image_size=224, patch_size=14, image_dim=512, task_dim=64,
                        down_dims=(256, 512, 1024), step_embed_dim=128, inference_steps=16),
 }
+RDPConfig.PRESETS = RDP_PRESETS
 
 
 # --- policy ---------------------------------------------------------------------------------

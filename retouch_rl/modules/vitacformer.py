@@ -27,10 +27,9 @@ with their own ``touch_*`` statistics (``data/history_windows.touch_stats``). Th
 """
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict
@@ -39,27 +38,19 @@ from torch import nn
 
 from retouch_rl.baseline_signals import HISTORY_FRAMES, ViTacKeys, touch_dim
 from retouch_rl.layout import TactileLayout, builtin_layout
-from retouch_rl.modules.configuration import VISION, PolicyConfig, baseline_from_stored
+from retouch_rl.modules.configuration import BaselineConfig, PolicyConfig
 from retouch_rl.modules.image_tokenizers import image_tokenizer
-from retouch_rl.schema import HORIZON, STATE_DIM, STD_FLOOR, VIEWS, Keys, check_tensor
+from retouch_rl.schema import HORIZON, STATE_DIM, STD_FLOOR, Keys, check_tensor
 
 
 # --- configuration --------------------------------------------------------------------------
 @dataclass
-class ViTacFormerConfig:
-    """Every hyper-parameter of ViTacFormer; defaults are the ``small`` preset."""
+class ViTacFormerConfig(BaselineConfig):
+    """Every hyper-parameter of ViTacFormer; defaults are the ``small`` preset (the shared vision and
+    task fields are ``BaselineConfig``'s; the image tokenizer is ``dim`` wide)."""
 
-    name: str = "small"
-    # Vision: the project's image tokenizer (modules/image_tokenizers.py), ``dim`` wide.
-    views: tuple[str, ...] = VIEWS
-    image_size: int = 96
-    vision: str = "patch"
-    patch_size: int = 8
-    keypoints: int = 16
-    conv_channels: int = 64
-    num_tasks: int = 7
-    # The task of each task id, as the training data listed them; empty: the built-in seven.
-    tasks: tuple[str, ...] = ()
+    LABEL: ClassVar[str] = "vitacformer"
+
     # Transformer sizes (ACT's names: encoder over the observation, decoder of the action queries).
     dim: int = 128
     heads: int = 4
@@ -73,58 +64,27 @@ class ViTacFormerConfig:
     # Future touch: the branch reads the ground truth for this many updates, then its own prediction.
     teacher_forcing_steps: int = 5000
 
-    def __post_init__(self) -> None:
-        self.views, self.tasks = tuple(self.views), tuple(self.tasks)
-        self.validate()
-
     def validate(self) -> None:
+        super().validate()
         for field in ("dim", "heads", "mlp", "encoder_layers", "decoder_layers", "future_layers", "style_layers",
-                      "latent_dim", "num_tasks"):
+                      "latent_dim"):
             if getattr(self, field) < 1:
                 raise ValueError(f"vitacformer.{field}: expected an integer >= 1, got {getattr(self, field)}")
         if self.dim % self.heads:
             raise ValueError(f"vitacformer.heads: expected a divisor of dim={self.dim}, got {self.heads}")
-        if self.vision not in VISION:
-            raise ValueError(f"vitacformer.vision: expected one of {VISION}, got {self.vision!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"vitacformer.dropout: expected 0 <= dropout < 1, got {self.dropout}")
         if self.teacher_forcing_steps < 0:
             raise ValueError(f"vitacformer.teacher_forcing_steps: expected >= 0, got {self.teacher_forcing_steps}")
-        self.vision_config()  # the tokenizer's own checks (image_size a multiple of patch_size, ...)
+        self.vision_config()
 
     def vision_config(self) -> PolicyConfig:
-        """The ``PolicyConfig`` the shared image tokenizer reads (its vision fields, ``ctx_dim = dim``)."""
-        return PolicyConfig.preset("tiny", views=self.views, image_size=self.image_size, vision=self.vision,
-                                   patch_size=self.patch_size, keypoints=self.keypoints,
-                                   conv_channels=self.conv_channels, ctx_dim=self.dim)
-
-    @property
-    def task_names(self) -> tuple[str, ...]:
-        """The task of each task id (``PolicyConfig.task_names``' rule)."""
-        if self.tasks:
-            return self.tasks
-        from retouch_rl.envs.task import TASKS
-
-        return tuple(TASKS)
+        """The shared image tokenizer's ``PolicyConfig``, ``dim`` wide."""
+        return self.image_config(self.dim)
 
     @property
     def image_tokens(self) -> int:
         return len(self.views) * self.vision_config().tokens_per_view
-
-    @classmethod
-    def preset(cls, name: str, **overrides: Any) -> ViTacFormerConfig:
-        """The named size preset (``tiny``, ``small``, ``paper``) with optional field overrides."""
-        if name not in VITAC_PRESETS:
-            raise ValueError(f"vitacformer preset: expected one of {sorted(VITAC_PRESETS)}, got {name!r}")
-        return dataclasses.replace(VITAC_PRESETS[name], **overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
-
-    @classmethod
-    def from_stored(cls, values: Mapping[str, Any]) -> ViTacFormerConfig:
-        """Rebuild the config saved with a checkpoint or export (``to_dict``, plus its ``family``)."""
-        return baseline_from_stored(cls, values, "vitacformer config")
 
 
 VITAC_PRESETS: dict[str, ViTacFormerConfig] = {
@@ -138,6 +98,7 @@ VITAC_PRESETS: dict[str, ViTacFormerConfig] = {
                                encoder_layers=4, decoder_layers=7, future_layers=4, style_layers=4, latent_dim=32,
                                dropout=0.1, teacher_forcing_steps=10000),
 }
+ViTacFormerConfig.PRESETS = VITAC_PRESETS
 
 
 # --- encoder layer --------------------------------------------------------------------------
