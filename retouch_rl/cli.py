@@ -23,6 +23,7 @@ import os
 import sys
 from collections.abc import Sequence
 from importlib import resources
+from types import ModuleType
 
 from retouch_rl.cli_help import is_group, recipe_groups, recipe_help
 
@@ -214,23 +215,33 @@ def _one_line_value_errors(recipe_main, name: str):
     return run
 
 
-def run_recipe(name: str, args: Sequence[str]) -> None:
-    """Validate, then run recipe ``name`` through ``hydra.main`` with ``args`` as its command line."""
-    import hydra
-
+def check_command(name: str, args: Sequence[str]) -> tuple[ModuleType, list[str], list[str]]:
+    """Everything ``retouch-rl name args...`` checks before it runs anything: the recipe exists and
+    defines ``main(cfg)``, the flags are Hydra's, and the overrides compose (each sweep value too).
+    Returns ``(recipe module, flags, overrides)``; raises ``UsageError`` naming what is wrong."""
     recipes = discover_recipes()
     module_name = recipe_module_name(name)
     if module_name.replace("_", "-") not in recipes:
         raise UsageError(f"unknown recipe {name!r}; available: {', '.join(recipes) or '(none)'}")
     flags, overrides = _split_args(args)
-    if {"--help", "-h"} & set(flags):
-        print(recipe_help(CONFIG_MODULE, RECIPE_PACKAGE, module_name))
-        return
-    if not {"--hydra-help", "--info", "-i"} & set(flags):
+    if not {"--help", "-h", "--hydra-help", "--info", "-i"} & set(flags):
         validate(module_name, overrides, multirun=bool({"-m", "--multirun"} & set(flags)))
     recipe = importlib.import_module(f"{RECIPE_PACKAGE}.{module_name}")
     if not callable(getattr(recipe, "main", None)):
         raise UsageError(f"recipe {name!r} defines no main(cfg)")
+    return recipe, flags, overrides
+
+
+def run_recipe(name: str, args: Sequence[str]) -> None:
+    """Check (``check_command``), then run recipe ``name`` through ``hydra.main`` with ``args`` as its
+    command line."""
+    import hydra
+
+    module_name = recipe_module_name(name)
+    if {"--help", "-h"} & set(args) and module_name.replace("_", "-") in discover_recipes():
+        print(recipe_help(CONFIG_MODULE, RECIPE_PACKAGE, module_name))  # before the recipe's imports
+        return
+    recipe, flags, overrides = check_command(name, args)
     task = hydra.main(config_path=f"pkg://{CONFIG_MODULE}", config_name=module_name, version_base="1.3")(
         _one_line_value_errors(recipe.main, name)
     )

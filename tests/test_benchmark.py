@@ -222,7 +222,13 @@ def test_report_only_tabulates_the_finished_cells_and_runs_none(smoke, tmp_path)
     ("suite.policy_steps={rdp:0}", "suite.policy_steps: expected null or {family: integer >= 1}"),
     ("suite.policy_steps={ppo:10}", "suite.policy_steps: expected null or {family: integer >= 1}"),
 ])
-def test_bad_benchmark_config_fails_in_one_line_before_anything_is_written(tmp_path, override, message):
-    run = benchmark(tmp_path, override)
-    assert run.returncode == 2 and message in run.stderr and run.stderr.count("\n") == 1
+def test_bad_benchmark_config_fails_in_one_line_before_anything_is_written(tmp_path, monkeypatch, capsys, override,
+                                                                          message):
+    from retouch_rl.cli import main
+
+    monkeypatch.chdir(tmp_path)  # in this process: the smoke runs above cover the console script
+    code = main(["benchmark", "suite=smoke", f"work_dir={tmp_path / 'work'}", f"results_dir={tmp_path / 'results'}",
+                 override])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and err.count("\n") == 1, err
     assert not (tmp_path / "work").exists() and not (tmp_path / "results").exists()

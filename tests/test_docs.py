@@ -18,6 +18,12 @@ Each block is one test, ``<doc>:<n>`` for the doc's n-th block (``README.md:3``,
   ```toml: parsed by tomllib (a ``pyproject.toml`` excerpt).
 - ```text: an output sample, not run. A block without a language fails: say what it is.
 - No placeholders (``<run>``, ``...``): a block that is not meant to run is output, so it is ```text.
+
+A shell block that runs a recipe (collects, trains, evaluates, benchmarks: any recipe but the
+instant ones in ``INSTANT``) takes tens of seconds even at the tiny sizes, so it runs under ``-m slow``,
+and so does every later block of its doc (they may read what it wrote). The default run still checks
+each of its ``retouch-rl`` commands, as the doc writes them, the way the CLI does before a run
+(``retouch_rl.cli.check_command``: the recipe, its flags, every override and sweep value composed).
 """
 from __future__ import annotations
 
@@ -116,6 +122,8 @@ def indented_code_lines(doc: str) -> list[int]:
 
 
 BLOCKS = [b for doc in DOCS for b in fenced_blocks(doc)]
+# Recipes that only read or print (a config, a layout, a dataset's summary): a block of them runs by default.
+INSTANT = {"layout-info", "model-info", "dataset-info"}
 
 
 # ---- shell lines ---------------------------------------------------------------------------------
@@ -171,6 +179,38 @@ def shell_script(text: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def recipe_commands(block: Block) -> list[tuple[str, list[str]]]:
+    """``(recipe, arguments)`` of each ``retouch-rl <recipe>`` command of a shell block, as written
+    (without the tiny sizes); ``retouch-rl --help`` names no recipe and is left out."""
+    found = []
+    for line in logical_lines(block.text) if block.lang in SHELLS else []:
+        words = shlex.split(split_comment(line.strip())[0])
+        if "retouch-rl" not in words or " ".join(words).startswith(NOT_RUN):
+            continue
+        rest = [w for w in words[words.index("retouch-rl") + 1:] if w != "&"]
+        if rest and not rest[0].startswith("-"):
+            found.append((rest[0].replace("_", "-"), rest[1:]))
+    return found
+
+
+def runs_a_recipe(block: Block) -> bool:
+    return any(recipe not in INSTANT and not {"--help", "-h", "--cfg"} & set(args)
+               for recipe, args in recipe_commands(block))
+
+
+def slow_blocks(blocks: list[Block]) -> set[str]:
+    """Ids of the blocks that run a recipe, and of every block after one in the same doc."""
+    slow, reached = set(), set()
+    for b in blocks:
+        if b.doc in reached or runs_a_recipe(b):
+            reached.add(b.doc)
+            slow.add(b.id)
+    return slow
+
+
+SLOW = slow_blocks(BLOCKS)
+
+
 # ---- running -------------------------------------------------------------------------------------
 @pytest.fixture(scope="session")
 def doc_folder(tmp_path_factory):
@@ -214,7 +254,24 @@ def test_every_block_names_what_it_is():
 RUNNABLE = [b for b in BLOCKS if b.lang not in TEXT]  # text blocks are output samples
 
 
-@pytest.mark.parametrize("block", RUNNABLE, ids=[b.id for b in RUNNABLE])
+COMMANDS = [b for b in BLOCKS if recipe_commands(b)]
+
+
+@pytest.mark.parametrize("block", COMMANDS, ids=[b.id for b in COMMANDS])
+def test_doc_commands_pass_the_cli_checks(block: Block, tmp_path, monkeypatch):
+    from retouch_rl.cli import UsageError, check_command
+
+    monkeypatch.chdir(tmp_path)  # a check writes nothing; a run folder here would say otherwise
+    for recipe, args in recipe_commands(block):
+        try:
+            check_command(recipe, args)
+        except UsageError as err:
+            pytest.fail(f"{block.doc}:{block.line}: retouch-rl {recipe} {' '.join(args)}\n{err}")
+    assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("block", [pytest.param(b, id=b.id, marks=[pytest.mark.slow] if b.id in SLOW else [])
+                                   for b in RUNNABLE])
 def test_doc_block(block: Block, doc_folder):
     cwd = doc_folder(block.doc)
     name = f"block_{block.index:02d}"
@@ -252,3 +309,17 @@ def test_tiny_command_appends_the_recipe_sizes_after_the_doc_own():
     assert tiny_command("retouch-rl collect") == f"retouch-rl collect {TINY['collect']}"
     script = shell_script("pip install -e .\nretouch-rl layout-info \\\n  layout=a.yaml  # a hand\n").splitlines()
     assert script[0].startswith(": not run") and shlex.split(script[1]) == ["retouch-rl", "layout-info", "layout=a.yaml"]
+
+
+def test_a_recipe_run_makes_its_block_and_the_rest_of_its_doc_slow():
+    def block(doc, index, text, lang="bash"):
+        return Block(doc, index, index, lang, text)
+
+    blocks = [block("a.md", 1, "retouch-rl layout-info layout=x.yaml\nretouch-rl train --help\n"),
+              block("a.md", 2, "import retouch_rl\n", "python"),
+              block("a.md", 3, "retouch-rl collect task=ButtonPress \\\n  episodes=2 &   # data\n"),
+              block("a.md", 4, "print('reads data/')\n", "python"),
+              block("b.md", 1, "retouch-rl --help\nretouch-rl model-info policy=rdp\n")]
+    assert recipe_commands(blocks[2]) == [("collect", ["task=ButtonPress", "episodes=2"])]
+    assert recipe_commands(blocks[4]) == [("model-info", ["policy=rdp"])]
+    assert slow_blocks(blocks) == {"a.md:3", "a.md:4"}

@@ -210,23 +210,21 @@ def test_evaluate_a_checkpoint_under_two_schedules_repeats_by_seed(tmp_path):
 
 
 def test_quickstart_cli_runs_every_stage_at_tiny_size_into_its_own_run_folder_and_exits(tmp_path):
-    """The console script end to end, in its own process, twice from one folder: each run writes
-    only under its own run folder, and the process exits (a 2-worker collection once left TorchRL's
-    weight-sync queue to hang the interpreter's exit)."""
+    """The console script end to end, in its own process: the run writes only under its own run
+    folder (a second run gets its own: ``test_cli.py::test_two_runs_in_one_second_get_two_run_folders``),
+    and the process exits (a 2-worker collection once left TorchRL's weight-sync queue to hang the
+    interpreter's exit)."""
     script = Path(sys.executable).with_name("retouch-rl")
     args = ["preset=tiny", "optim_preset=tiny", "episodes=3", "image_size=32", "tpe_steps=10", "train_steps=10",
             "freeze_tpe_steps=5", "rollouts=2", "max_steps=60", "collect_workers=2", "progress=false"]
-    printed = []
-    for _ in range(2):
-        run = subprocess.run([str(script), "quickstart", *args], cwd=tmp_path, capture_output=True, text=True,
-                             timeout=240)
-        assert run.returncode == 0, run.stderr[-2000:]
-        assert "mean score, blocking, 2 rollouts, seed 0:" in run.stdout
-        printed += [Path(line.removeprefix("retouch-rl quickstart: wrote ")) for line in run.stdout.splitlines()
-                    if line.startswith("retouch-rl quickstart: wrote ")]
+    run = subprocess.run([str(script), "quickstart", *args], cwd=tmp_path, capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "mean score, blocking, 2 rollouts, seed 0:" in run.stdout
+    printed = [Path(line.removeprefix("retouch-rl quickstart: wrote ")) for line in run.stdout.splitlines()
+               if line.startswith("retouch-rl quickstart: wrote ")]
     assert [p.name for p in tmp_path.iterdir()] == ["runs"]  # nothing in the current directory
     runs = sorted(p.parent for p in tmp_path.glob("runs/quickstart/*/*/quickstart_scores.md"))
-    assert len(runs) == 2 and sorted(printed) == runs
+    assert len(runs) == 1 and printed == runs
     for folder in runs:
         text = (folder / "quickstart_scores.md").read_text()
         assert "| tiny-blocking | standard |" in text and "| tiny-no_intra_chunk | standard |" in text
