@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from retouch_rl.benchmark import tables as T
@@ -67,10 +68,12 @@ def execution_table(folders: list[Path]) -> T.Table:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("folders", nargs="+", type=Path, help="retouch-rl evaluate output folders, one per schedule")
+    folders = parser.parse_args().folders
     try:
-        print(execution_table(parser.parse_args().folders).markdown())
-    except ValueError as err:  # bad input: one line, exit status 2
-        parser.error(str(err))
+        print(execution_table(folders).markdown())
+    except ValueError as err:  # bad input: one line, exit status 2 (argparse's error() adds a usage line)
+        print(f"execution_table.py: {err}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":
